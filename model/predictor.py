@@ -1,0 +1,188 @@
+"""Inference API: uint8 image pairs in, float32 disparity and uncertainty maps out.
+
+A service or a script uses :class:`Predictor` without knowing the network's internals. It
+normalises, pads to a multiple of 32 (top and right), runs CFNet under ``torch.inference_mode()``
+on the configured device (optionally with bf16/fp16 autocast on CUDA) and crops back.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import torch
+
+from model.cfnet import CFNet, CFNetOutput
+from model.checkpoint import load_checkpoint, load_into
+from model.config import Activation, CFNetConfig
+from model.preprocess import MIN_SIDE, crop_top_right, pad_top_right, padded_size, to_normalized_tensor
+
+logger = logging.getLogger(__name__)
+
+Precision = Literal["fp32", "bf16", "fp16"]
+
+__all__ = ["MIN_SIDE", "InputError", "Prediction", "Predictor", "PredictorConfig"]
+
+
+class InputError(ValueError):
+    """Images the predictor cannot take (dtype, shape, size)."""
+
+
+@dataclass(frozen=True)
+class PredictorConfig:
+    """How to build and run the network; see docs/CONTRACTS.md."""
+
+    max_disparity: int = 256
+    activation: Activation = "mish"
+    device: str = "cpu"
+    precision: Precision = "fp32"
+    checkpoint: str | None = None
+    allow_random_weights: bool = False
+    seed: int = 0
+    num_threads: int | None = None
+
+    def __post_init__(self) -> None:
+        CFNetConfig(self.max_disparity, self.activation)  # validates both
+        if self.precision not in ("fp32", "bf16", "fp16"):
+            raise ValueError(f"precision must be fp32, bf16 or fp16, got {self.precision!r}")
+        if self.precision != "fp32" and not self.device.startswith("cuda"):
+            raise ValueError(f"precision {self.precision} needs a CUDA device (autocast), got {self.device!r}")
+        if self.checkpoint is None and not self.allow_random_weights:
+            raise ValueError("no checkpoint given: pass one, or allow_random_weights=True for tests and benchmarks")
+        if self.num_threads is not None and self.num_threads < 1:
+            raise ValueError(f"num_threads must be >= 1, got {self.num_threads}")
+
+
+@dataclass
+class Prediction:
+    """float32 maps at the input's size: (H, W) for one pair, (B, H, W) for a batch. Units: px."""
+
+    disparity: np.ndarray
+    uncertainty: np.ndarray
+    disparity_s3: np.ndarray
+    uncertainty_s3: np.ndarray
+    disparity_s4: np.ndarray
+    uncertainty_s4: np.ndarray
+
+    def __getitem__(self, i: int) -> Prediction:
+        """The i-th pair of a batch prediction."""
+        return Prediction(
+            self.disparity[i], self.uncertainty[i], self.disparity_s3[i], self.uncertainty_s3[i],
+            self.disparity_s4[i], self.uncertainty_s4[i],
+        )
+
+
+def _as_batch(x: np.ndarray, name: str) -> np.ndarray:
+    """Validate uint8 H×W, H×W×3, B×H×W or B×H×W×3 and return B×H×W×C (C = 1 or 3)."""
+    if not isinstance(x, np.ndarray):
+        raise InputError(f"{name} must be a numpy array, got {type(x).__name__}")
+    if x.dtype != np.uint8:
+        raise InputError(f"{name} must be uint8, got {x.dtype}")
+    if x.ndim == 3 and x.shape[-1] == 4:
+        raise InputError(f"{name} has 4 channels (RGBA?), shape {x.shape}: send H×W×3 RGB or H×W gray")
+    if x.ndim == 2:
+        x = x[None, :, :, None]
+    elif x.ndim == 3:
+        x = x[None] if x.shape[-1] == 3 else x[..., None]
+    elif x.ndim != 4 or x.shape[-1] not in (1, 3):
+        raise InputError(f"{name} must be H×W, H×W×3, B×H×W or B×H×W×3, got shape {x.shape}")
+    if x.ndim != 4:
+        raise InputError(f"{name} must be H×W, H×W×3, B×H×W or B×H×W×3, got shape {x.shape}")
+    h, w = x.shape[1], x.shape[2]
+    if h < MIN_SIDE or w < MIN_SIDE:
+        raise InputError(f"{name} is {h}×{w}; each side must be at least {MIN_SIDE} px")
+    return x
+
+
+class Predictor:
+    """CFNet ready to answer: built once, weights loaded, eval mode, on its device.
+
+    Thread-safety: call from one thread at a time (``inference_mode`` is thread-local and
+    entered on each call).
+    """
+
+    def __init__(self, config: PredictorConfig, model: CFNet | None = None) -> None:
+        self.config = config
+        if config.num_threads is not None:
+            torch.set_num_threads(config.num_threads)
+        self.device = str(torch.device(config.device))
+        if self.device.startswith("cuda") and not torch.cuda.is_available():
+            raise ValueError(f"device {config.device!r} asked for but CUDA is not available")
+        net_cfg = CFNetConfig(config.max_disparity, config.activation)
+        if model is None:
+            torch.manual_seed(config.seed)
+            model = CFNet(net_cfg)
+        elif model.config != net_cfg:
+            raise ValueError(f"model config {model.config} differs from predictor config {net_cfg}")
+        if config.checkpoint is not None:
+            ck = load_checkpoint(config.checkpoint, map_location="cpu")
+            load_into(model, ck.state_dict)
+            self.weights_id = ck.weights_id
+            self.random_weights = False
+            logger.info("loaded weights %s from %s", self.weights_id, config.checkpoint)
+        else:
+            self.weights_id = f"random-seed{config.seed}"
+            self.random_weights = True
+            logger.warning("CFNet runs on RANDOM weights (seed %d): outputs are meaningless", config.seed)
+        self.model = model.to(self.device).eval()
+        for p in self.model.parameters():
+            p.requires_grad_(False)
+
+    @staticmethod
+    def padded_shape(h: int, w: int) -> tuple[int, int]:
+        """The network's input size for an h×w image (each side up to a multiple of 32)."""
+        return padded_size(h), padded_size(w)
+
+    def _autocast(self) -> contextlib.AbstractContextManager[None]:
+        if self.config.precision == "fp32":
+            return contextlib.nullcontext()
+        dtype = torch.bfloat16 if self.config.precision == "bf16" else torch.float16
+        return torch.autocast(device_type="cuda", dtype=dtype)
+
+    def run_tensors(self, left: torch.Tensor, right: torch.Tensor) -> CFNetOutput:
+        """Normalised B×3×H×W tensors of any size → CFNetOutput cropped back to H×W (float32)."""
+        with torch.inference_mode():
+            lp, pad = pad_top_right(left.to(self.device))
+            rp, _ = pad_top_right(right.to(self.device))
+            with self._autocast():
+                out = self.model.infer(lp, rp)
+            return CFNetOutput(*(crop_top_right(t.float(), pad) for t in _fields(out)))
+
+    def predict(self, left: np.ndarray, right: np.ndarray) -> Prediction:
+        """One pair (H×W×3 / H×W uint8) or a batch (B×H×W×3 / B×H×W) → :class:`Prediction`.
+
+        Raises InputError for wrong dtype, shape, unequal sizes or a side under 64 px.
+        """
+        single = left.ndim == 2 or (left.ndim == 3 and left.shape[-1] == 3) if isinstance(left, np.ndarray) else False
+        lb, rb = _as_batch(left, "left"), _as_batch(right, "right")
+        if lb.shape[:3] != rb.shape[:3]:
+            raise InputError(f"left {lb.shape[1:3]} and right {rb.shape[1:3]} differ in size or batch")
+        out = self.run_tensors(to_normalized_tensor(lb), to_normalized_tensor(rb))
+        arrays = [t.cpu().numpy().astype(np.float32, copy=False) for t in _fields(out)]
+        if single:
+            arrays = [a[0] for a in arrays]
+        return Prediction(*arrays)
+
+    def predict_batch(self, lefts: Sequence[np.ndarray], rights: Sequence[np.ndarray]) -> list[Prediction]:
+        """Equal-sized pairs run as one batch → one :class:`Prediction` per pair ((H, W) maps)."""
+        if len(lefts) != len(rights) or not lefts:
+            raise InputError(f"need as many left as right images (>0), got {len(lefts)} and {len(rights)}")
+        lb = [_as_batch(x, "left") for x in lefts]
+        rb = [_as_batch(x, "right") for x in rights]
+        shapes = {x.shape[1:3] for x in lb + rb}
+        if len(shapes) != 1:
+            raise InputError(f"a batch needs equal image sizes, got {sorted(shapes)}")
+        # Gray and RGB may mix: normalise each to 3 channels before stacking.
+        lt = torch.cat([to_normalized_tensor(x) for x in lb])
+        rt = torch.cat([to_normalized_tensor(x) for x in rb])
+        out = self.run_tensors(lt, rt)
+        pred = Prediction(*[t.cpu().numpy().astype(np.float32, copy=False) for t in _fields(out)])
+        return [pred[i] for i in range(lt.shape[0])]
+
+
+def _fields(o: CFNetOutput) -> Iterator[torch.Tensor]:
+    yield from (o.disparity, o.uncertainty, o.disparity_s3, o.uncertainty_s3, o.disparity_s4, o.uncertainty_s4)
