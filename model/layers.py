@@ -37,11 +37,6 @@ def make_act(activation: Activation) -> nn.Module:
     return Mish() if activation == "mish" else nn.ReLU(inplace=True)
 
 
-def act_fn(activation: Activation, x: torch.Tensor) -> torch.Tensor:
-    """Functional activation used at the hourglass merges and the SPP output."""
-    return mish(x) if activation == "mish" else F.relu(x)
-
-
 def convbn(cin: int, cout: int, kernel: int, stride: int, pad: int) -> nn.Sequential:
     """2D conv (no bias) + BatchNorm2d; keys ``0.weight`` and ``1.*``."""
     return nn.Sequential(
@@ -122,8 +117,8 @@ class PyramidPooling(nn.Module):
 
     def __init__(self, channels: int, activation: Activation) -> None:
         super().__init__()
-        self.activation = activation
         self.path_module_list = nn.ModuleList([ConvBNAct(channels, activation) for _ in range(4)])
+        self.merge_act = make_act(activation)  # parameter-free: adds no state_dict keys
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         h, w = int(x.shape[2]), int(x.shape[3])
@@ -133,7 +128,7 @@ class PyramidPooling(nn.Module):
             out = module(out)
             out = F.interpolate(out, size=(h, w), mode="bilinear", align_corners=False)
             pp_sum = pp_sum + 0.25 * out
-        return act_fn(self.activation, pp_sum / 2.0)
+        return self.merge_act(pp_sum / 2.0)
 
 
 def feature_head(cin: int, mid: int, cout: int, activation: Activation) -> nn.Sequential:
@@ -167,7 +162,6 @@ class Hourglass3d(nn.Module):
 
     def __init__(self, c: int, activation: Activation) -> None:
         super().__init__()
-        self.activation = activation
         self.conv1 = nn.Sequential(convbn_3d(c, 2 * c, 3, 2, 1), make_act(activation))
         self.conv2 = nn.Sequential(convbn_3d(2 * c, 2 * c, 3, 1, 1), make_act(activation))
         self.conv3 = nn.Sequential(convbn_3d(2 * c, 4 * c, 3, 2, 1), make_act(activation))
@@ -176,14 +170,15 @@ class Hourglass3d(nn.Module):
         self.conv6 = deconvbn_3d(2 * c, c)
         self.redir1 = convbn_3d(c, c, 1, 1, 0)
         self.redir2 = convbn_3d(2 * c, 2 * c, 1, 1, 0)
+        self.merge_act = make_act(activation)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         conv1 = self.conv1(x)  # B×2C×D/2×H/2×W/2
         conv2 = self.conv2(conv1)
         conv3 = self.conv3(conv2)  # B×4C×D/4×H/4×W/4
         conv4 = self.conv4(conv3)
-        conv5 = act_fn(self.activation, self.conv5(conv4) + self.redir2(conv2))
-        return act_fn(self.activation, self.conv6(conv5) + self.redir1(x))
+        conv5 = self.merge_act(self.conv5(conv4) + self.redir2(conv2))
+        return self.merge_act(self.conv6(conv5) + self.redir1(x))
 
 
 class HourglassUp(nn.Module):
@@ -195,7 +190,6 @@ class HourglassUp(nn.Module):
 
     def __init__(self, c: int, activation: Activation) -> None:
         super().__init__()
-        self.activation = activation
         self.conv1 = nn.Conv3d(c, 2 * c, kernel_size=3, stride=2, padding=1, bias=False)
         self.conv2 = nn.Sequential(convbn_3d(2 * c, 2 * c, 3, 1, 1), make_act(activation))
         self.conv3 = nn.Conv3d(2 * c, 4 * c, kernel_size=3, stride=2, padding=1, bias=False)
@@ -208,6 +202,7 @@ class HourglassUp(nn.Module):
         self.redir1 = convbn_3d(c, c, 1, 1, 0)
         self.redir2 = convbn_3d(2 * c, 2 * c, 1, 1, 0)
         self.redir3 = convbn_3d(4 * c, 4 * c, 1, 1, 0)
+        self.merge_act = make_act(activation)
 
     def forward(self, x: torch.Tensor, f5: torch.Tensor, f6: torch.Tensor) -> torch.Tensor:
         conv1 = self.conv1(x)  # B×2C×D/2×H/2×W/2, no BN, no activation
@@ -216,5 +211,5 @@ class HourglassUp(nn.Module):
         conv3 = self.conv3(conv2)  # B×4C×D/4×H/4×W/4
         conv3 = self.combine2(torch.cat((conv3, f6), dim=1))
         conv4 = self.conv4(conv3)
-        conv8 = act_fn(self.activation, self.conv8(conv4) + self.redir2(conv2))
-        return act_fn(self.activation, self.conv9(conv8) + self.redir1(x))
+        conv8 = self.merge_act(self.conv8(conv4) + self.redir2(conv2))
+        return self.merge_act(self.conv9(conv8) + self.redir1(x))

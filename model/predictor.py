@@ -19,6 +19,7 @@ import torch
 from model.cfnet import CFNet, CFNetOutput
 from model.checkpoint import load_checkpoint, load_into
 from model.config import Activation, CFNetConfig
+from model.fast import optimize_for_inference
 from model.preprocess import MIN_SIDE, crop_top_right, pad_top_right, padded_size, to_normalized_tensor
 
 logger = logging.getLogger(__name__)
@@ -44,6 +45,7 @@ class PredictorConfig:
     allow_random_weights: bool = False
     seed: int = 0
     num_threads: int | None = None
+    optimize: bool = True
 
     def __post_init__(self) -> None:
         CFNetConfig(self.max_disparity, self.activation)  # validates both
@@ -128,9 +130,11 @@ class Predictor:
             self.weights_id = f"random-seed{config.seed}"
             self.random_weights = True
             logger.warning("CFNet runs on RANDOM weights (seed %d): outputs are meaningless", config.seed)
-        self.model = model.to(self.device).eval()
-        for p in self.model.parameters():
+        # ``network`` keeps the reference layout (checkpoints); ``model`` is what runs.
+        self.network = model.to(self.device).eval()
+        for p in self.network.parameters():
             p.requires_grad_(False)
+        self.model: CFNet = optimize_for_inference(self.network) if config.optimize else self.network
 
     @staticmethod
     def padded_shape(h: int, w: int) -> tuple[int, int]:

@@ -108,7 +108,8 @@ def test_checkpoint_gives_weights_id(tmp_path: Path) -> None:
     torch.manual_seed(7)
     net = CFNet(CFNetConfig(max_disparity=64))
     wid = save_checkpoint(tmp_path / "w.ckpt", net)
-    p = Predictor(PredictorConfig(max_disparity=64, checkpoint=str(tmp_path / "w.ckpt")))
+    # optimize=False runs the reference op sequence, so it must give the network's own bits.
+    p = Predictor(PredictorConfig(max_disparity=64, checkpoint=str(tmp_path / "w.ckpt"), optimize=False))
     assert p.weights_id == wid and not p.random_weights
     left, right = _pair(64, 128)
     with torch.inference_mode():
