@@ -33,8 +33,12 @@ def _one(size: str, args: argparse.Namespace) -> dict:
     h, w = (int(v) for v in size.split("x"))
     p = Predictor(
         PredictorConfig(
-            max_disparity=args.max_disparity, device=args.device, precision=args.precision,
-            allow_random_weights=True, activation=args.activation, num_threads=args.threads,
+            max_disparity=args.max_disparity,
+            device=args.device,
+            precision=args.precision,
+            allow_random_weights=True,
+            activation=args.activation,
+            num_threads=args.threads,
         )
     )
     rng = np.random.default_rng(0)
@@ -56,7 +60,9 @@ def _one(size: str, args: argparse.Namespace) -> dict:
         torch.cuda.reset_peak_memory_stats()
     times = [run() for _ in range(args.runs)]
     out = {
-        "size": size, "median_s": statistics.median(times), "runs": times,
+        "size": size,
+        "median_s": statistics.median(times),
+        "runs": times,
         "peak_rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
     }
     if cuda:
@@ -82,9 +88,24 @@ def main() -> None:
     rows = []
     for size in args.sizes.split(","):
         cmd = [
-            sys.executable, __file__, "--child", size, "--runs", str(args.runs), "--threads", str(args.threads),
-            "--batch", str(args.batch), "--device", args.device, "--precision", args.precision,
-            "--activation", args.activation, "--max-disparity", str(args.max_disparity),
+            sys.executable,
+            __file__,
+            "--child",
+            size,
+            "--runs",
+            str(args.runs),
+            "--threads",
+            str(args.threads),
+            "--batch",
+            str(args.batch),
+            "--device",
+            args.device,
+            "--precision",
+            args.precision,
+            "--activation",
+            args.activation,
+            "--max-disparity",
+            str(args.max_disparity),
         ]
         env = {**os.environ, "OMP_NUM_THREADS": str(args.threads)}
         res = subprocess.run(cmd, capture_output=True, text=True, check=True, env=env)

@@ -1,0 +1,119 @@
+"""Augmentations keep left, right and disparity consistent (ARCHITECTURE.md §14.1)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from model.data import (
+    AugmentConfig,
+    Augmenter,
+    StereoSample,
+    SyntheticConfig,
+    SyntheticDataset,
+    TrainStream,
+    chromatic_jitter,
+    collate_samples,
+    half_resolution,
+    random_crop,
+    right_occlusion,
+)
+
+
+def _sample(h: int = 40, w: int = 60) -> StereoSample:
+    rng = np.random.default_rng(0)
+    return StereoSample(
+        left=rng.integers(0, 256, (h, w, 3), dtype=np.uint8),
+        right=rng.integers(0, 256, (h, w, 3), dtype=np.uint8),
+        disparity=rng.uniform(1, 30, (h, w)).astype(np.float32),
+        name="t",
+    )
+
+
+def _find(big: np.ndarray, small: np.ndarray) -> tuple[int, int]:
+    hs, ws = small.shape[:2]
+    for y in range(big.shape[0] - hs + 1):
+        for x in range(big.shape[1] - ws + 1):
+            if np.array_equal(big[y : y + hs, x : x + ws], small):
+                return y, x
+    raise AssertionError("crop not found")
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_crop_crops_all_three_alike(seed: int) -> None:
+    s = _sample()
+    c = random_crop(s, 16, 24, np.random.default_rng(seed))
+    assert c.left.shape == (16, 24, 3) and c.disparity is not None and c.disparity.shape == (16, 24)
+    y, x = _find(s.left, c.left)
+    np.testing.assert_array_equal(c.right, s.right[y : y + 16, x : x + 24])
+    assert s.disparity is not None
+    np.testing.assert_array_equal(c.disparity, s.disparity[y : y + 16, x : x + 24])
+
+
+def test_crop_shrinks_to_small_images() -> None:
+    c = random_crop(_sample(20, 30), 64, 24, np.random.default_rng(0))
+    assert c.left.shape == (20, 24, 3)
+
+
+def test_occlusion_touches_only_the_right_image_with_its_mean() -> None:
+    s = _sample()
+    rng = np.random.default_rng(3)
+    out = right_occlusion(s.right, rng, row_half=(5, 10), col_half=(5, 10))
+    changed = np.any(out != s.right, axis=-1)
+    assert changed.any()
+    mean = np.round(s.right.reshape(-1, 3).mean(0)).astype(np.uint8)
+    assert (out[changed] == mean).all()
+    ys, xs = np.nonzero(changed)
+    assert ys.max() - ys.min() < 20 and xs.max() - xs.min() < 20  # one rectangle within the half-sizes
+    # through the Augmenter: left and disparity are untouched
+    aug = Augmenter(
+        AugmentConfig(
+            chromatic=False, crop=None, occlusion_prob=1.0, occlusion_row_half=(5, 10), occlusion_col_half=(5, 10)
+        )
+    )
+    a = aug(s, np.random.default_rng(1))
+    np.testing.assert_array_equal(a.left, s.left)
+    np.testing.assert_array_equal(a.disparity, s.disparity)
+    assert not np.array_equal(a.right, s.right)
+
+
+def test_chromatic_is_asymmetric_and_geometric_content_kept() -> None:
+    s = _sample()
+    aug = Augmenter(AugmentConfig(chromatic=True, crop=None, occlusion_prob=0.0))
+    a = aug(s, np.random.default_rng(5))
+    np.testing.assert_array_equal(a.disparity, s.disparity)
+    gain_l = a.left.astype(float).mean() / s.left.astype(float).mean()
+    gain_r = a.right.astype(float).mean() / s.right.astype(float).mean()
+    assert abs(gain_l - gain_r) > 1e-3  # independent factors per view
+    # brightness 1, gamma 1, contrast 1 is the identity
+    ident = chromatic_jitter(s.left, np.random.default_rng(0), (1, 1), (1, 1), (1, 1))
+    np.testing.assert_array_equal(ident, s.left)
+    bright = chromatic_jitter(np.full((2, 2, 3), 100, np.uint8), np.random.default_rng(0), (2, 2), (1, 1), (1, 1))
+    assert (bright == 200).all()
+
+
+def test_half_resolution_scales_values_and_size() -> None:
+    s = _sample(40, 60)
+    assert s.disparity is not None
+    s.disparity[:] = 10.0
+    s.disparity[0:2, 0:2] = 0.0
+    h = half_resolution(s)
+    assert h.left.shape == (20, 30, 3) and h.disparity is not None
+    assert set(np.unique(h.disparity)) <= {0.0, 5.0}
+    assert h.disparity[0, 0] == 0.0
+
+
+def test_train_stream_is_a_function_of_seed_and_position() -> None:
+    base = SyntheticDataset(SyntheticConfig(height=32, width=64, max_disparity=16), length=5, seed=0)
+    aug = AugmentConfig(crop=(32, 64), occlusion_prob=0.5, occlusion_row_half=(4, 8), occlusion_col_half=(4, 8))
+    a = TrainStream(base, aug, seed=3)
+    b = TrainStream(base, aug, seed=3)
+    for k in (0, 4, 7, 12):
+        for key in ("left", "right", "disparity"):
+            assert np.array_equal(a[k][key].numpy(), b[k][key].numpy())
+    # each pass over the base set visits every sample once, in a fresh order
+    first = [a.base_index(k) for k in range(5)]
+    second = [a.base_index(k) for k in range(5, 10)]
+    assert sorted(first) == sorted(second) == list(range(5)) and first != second
+    batch = collate_samples([a[0], a[1]])
+    assert batch["left"].shape == (2, 32, 64, 3) and batch["disparity"].shape == (2, 32, 64)

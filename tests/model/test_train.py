@@ -1,0 +1,128 @@
+"""Training: schedule, config, a few steps lower the loss, resume is bit-exact, export loads back."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from model.checkpoint import load_checkpoint, load_into
+from model.train import StepSchedule, TrainConfig, Trainer, export_weights, find_latest_checkpoint, load_config
+
+TINY = {"type": "synthetic", "length": 1, "height": 64, "width": 128, "max_disparity": 48}
+
+
+def _cfg(tmp_path: Path, **kw: object) -> TrainConfig:
+    base: dict[str, object] = dict(
+        name="tiny",
+        out_dir=str(tmp_path / "run"),
+        train=dict(TINY),
+        augment=None,
+        max_disparity=64,
+        activation="relu",
+        batch_size=1,
+        lr=1e-3,
+        max_steps=8,
+        num_workers=0,
+        num_threads=1,
+        log_every=100,
+        val_every=1000,
+        checkpoint_minutes=1e9,
+        schedule_unit="step",
+    )
+    base.update(kw)
+    return TrainConfig(**base)  # type: ignore[arg-type]
+
+
+def test_step_schedule_reference_semantics() -> None:
+    s = StepSchedule.parse(1e-3, "12,16,18,20:2")
+    assert s.lr(0) == 1e-3 and s.lr(11.9) == 1e-3
+    assert s.lr(12) == pytest.approx(5e-4) and s.lr(16) == pytest.approx(2.5e-4) and s.lr(19) == pytest.approx(1.25e-4)
+    assert StepSchedule.parse(1e-3, "300:10").lr(300) == pytest.approx(1e-4)
+    assert StepSchedule.parse(1e-3, "").lr(1e9) == 1e-3
+    with pytest.raises(ValueError):
+        StepSchedule.parse(1e-3, "12,16")
+
+
+def test_load_config_with_overrides(tmp_path: Path) -> None:
+    p = tmp_path / "c.yaml"
+    p.write_text("name: x\nmax_steps: 5\ntrain: {type: synthetic, length: 3}\n")
+    cfg = load_config(p, ["batch_size=4", "train.height=64", "augment.crop=[32,64]"])
+    assert cfg.batch_size == 4 and cfg.train["height"] == 64 and cfg.train["length"] == 3
+    aug = cfg.augment_config()
+    assert aug is not None and aug.crop == (32, 64)
+    with pytest.raises(ValueError, match="unknown config keys"):
+        load_config(p, ["bogus=1"])
+    with pytest.raises(ValueError, match="exactly one"):
+        load_config(p, ["epochs=3"])
+
+
+def test_repo_recipes_parse() -> None:
+    for path in sorted(Path("configs").glob("*.yaml")):
+        cfg = load_config(path)
+        assert cfg.name, path
+
+
+@pytest.mark.slow
+def test_few_steps_lower_the_loss_and_resume_is_exact(tmp_path: Path) -> None:
+    torch.set_num_threads(1)
+    # one fixed scene: a few Adam steps must fit it markedly better
+    tr = Trainer(_cfg(tmp_path, max_steps=12, checkpoint_every=10))
+    batch = next(tr._loader())
+    losses = [tr.train_step(batch)[0] for _ in range(12)]
+    assert min(losses[-3:]) < 0.6 * losses[0], losses
+
+    # resume: a run that checkpoints at step 2 continues with the same step-3 loss, bit for bit
+    cfg = _cfg(
+        tmp_path / "b",
+        max_steps=3,
+        checkpoint_every=2,
+        keep_checkpoints=5,
+        train={**TINY, "length": 50},
+        augment={
+            "crop": [64, 128],
+            "occlusion_prob": 0.5,
+            "occlusion_row_half": [5, 15],
+            "occlusion_col_half": [5, 15],
+        },
+    )
+    first = Trainer(cfg)
+    first.fit(max_new_steps=2)  # saves checkpoint_000002
+    step3 = first.train_step(next(first._loader()))[0]
+    ck = find_latest_checkpoint(cfg.run_dir)
+    assert ck is not None and ck.name == "checkpoint_000002.ckpt"
+    again = Trainer(cfg, resume="auto")
+    assert again.step == 2
+    assert again.train_step(next(again._loader()))[0] == step3
+
+    # the checkpoint is in the reference format
+    raw = torch.load(ck, map_location="cpu", weights_only=True)
+    assert set(raw) >= {"epoch", "model", "optimizer", "trainer"}
+    assert all(k.startswith("module.") for k in raw["model"])
+
+    # export: fp16, reference format, loads back into CFNet
+    out = tmp_path / "w.fp16.pt"
+    export_weights(ck, out)
+    loaded = load_checkpoint(out)
+    assert loaded.extra["cfnet"]["activation"] == "relu"
+    assert all(v.dtype in (torch.float16, torch.int64) for v in loaded.state_dict.values())
+    from model.cfnet import CFNet
+    from model.config import CFNetConfig
+
+    load_into(CFNet(CFNetConfig(max_disparity=64, activation="relu")), loaded.state_dict)
+
+
+@pytest.mark.slow
+def test_relu_to_mish_switch_keeps_weights(tmp_path: Path) -> None:
+    torch.set_num_threads(1)
+    tr = Trainer(_cfg(tmp_path, max_steps=2, switch_to_mish_at=1))
+    tr.fit()
+    assert tr.activation == "mish" and tr.net.config.activation == "mish"  # type: ignore[union-attr]
+    ck = find_latest_checkpoint(tr.cfg.run_dir)
+    assert ck is not None
+    assert load_checkpoint(ck).extra["trainer"]["activation"] == "mish"
+    before = {k: v.clone() for k, v in tr.net.state_dict().items()}
+    tr.switch_to_mish()  # same layout: a state dict moves between activations unchanged
+    for k, v in tr.net.state_dict().items():
+        assert torch.equal(v, before[k])
