@@ -172,20 +172,39 @@ class Predictor:
         return Prediction(*arrays)
 
     def predict_batch(self, lefts: Sequence[np.ndarray], rights: Sequence[np.ndarray]) -> list[Prediction]:
-        """Equal-sized pairs run as one batch → one :class:`Prediction` per pair ((H, W) maps)."""
+        """Pairs of one padded shape run as one batch → one :class:`Prediction` per pair ((H, W) maps).
+
+        Pairs may differ in size as long as :meth:`padded_shape` agrees: each is padded on its own
+        (top and right, exactly as when it runs alone) and cropped back with its own padding.
+        Raises InputError when the padded shapes differ or a pair is invalid.
+        """
         if len(lefts) != len(rights) or not lefts:
             raise InputError(f"need as many left as right images (>0), got {len(lefts)} and {len(rights)}")
         lb = [_as_batch(x, "left") for x in lefts]
         rb = [_as_batch(x, "right") for x in rights]
-        shapes = {x.shape[1:3] for x in lb + rb}
-        if len(shapes) != 1:
-            raise InputError(f"a batch needs equal image sizes, got {sorted(shapes)}")
-        # Gray and RGB may mix: normalise each to 3 channels before stacking.
-        lt = torch.cat([to_normalized_tensor(x) for x in lb])
-        rt = torch.cat([to_normalized_tensor(x) for x in rb])
-        out = self.run_tensors(lt, rt)
-        pred = Prediction(*[t.cpu().numpy().astype(np.float32, copy=False) for t in _fields(out)])
-        return [pred[i] for i in range(lt.shape[0])]
+        for i, (a, b) in enumerate(zip(lb, rb, strict=True)):
+            if a.shape[:3] != b.shape[:3]:
+                raise InputError(f"pair {i}: left {a.shape[1:3]} and right {b.shape[1:3]} differ in size")
+        padded = {self.padded_shape(int(x.shape[1]), int(x.shape[2])) for x in lb}
+        if len(padded) != 1:
+            raise InputError(f"a batch needs one padded shape, got {sorted(padded)}")
+        # Gray and RGB may mix: normalise each to 3 channels, pad each alone, then stack.
+        pads, lt, rt = [], [], []
+        for a, b in zip(lb, rb, strict=True):
+            la, pad = pad_top_right(to_normalized_tensor(a))
+            ra, _ = pad_top_right(to_normalized_tensor(b))
+            pads.extend([pad] * la.shape[0])
+            lt.append(la)
+            rt.append(ra)
+        with torch.inference_mode():
+            lp, rp = torch.cat(lt).to(self.device), torch.cat(rt).to(self.device)
+            with self._autocast():
+                out = self.model.infer(lp, rp)
+            maps = [t.float().cpu() for t in _fields(out)]
+        return [
+            Prediction(*[crop_top_right(m[i], pad).numpy().astype(np.float32, copy=False) for m in maps])
+            for i, pad in enumerate(pads)
+        ]
 
 
 def _fields(o: CFNetOutput) -> Iterator[torch.Tensor]:

@@ -129,3 +129,15 @@ def test_cuda_matches_cpu_and_autocast_runs() -> None:
             PredictorConfig(max_disparity=64, allow_random_weights=True, device="cuda", precision=prec)  # type: ignore[arg-type]
         ).predict(left, right)
         assert out.disparity.dtype == np.float32 and np.isfinite(out.disparity).all()
+
+
+def test_batch_of_one_padded_shape_with_different_sizes(predictor: Predictor) -> None:
+    a, b = _pair(70, 130, seed=1), _pair(90, 150, shift=7, seed=2)  # both pad to 96×160
+    batch = predictor.predict_batch([a[0], b[0]], [a[1], b[1]])
+    assert batch[0].disparity.shape == (70, 130) and batch[1].disparity.shape == (90, 150)
+    for got, pair in zip(batch, (a, b), strict=True):
+        alone = predictor.predict(*pair).disparity
+        d = np.abs(got.disparity - alone)
+        assert d.mean() <= 0.05 and (d > 1).mean() <= 0.01
+    with pytest.raises(InputError, match="padded shape"):
+        predictor.predict_batch([a[0], _pair(100, 130)[0]], [a[1], _pair(100, 130)[1]])

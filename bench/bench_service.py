@@ -1,0 +1,252 @@
+"""Benchmark of the service against the bare predictor (CPU, random weights).
+
+    python bench/bench_service.py [--height 256 --width 512 --max-disparity 256 ...]
+
+1. The predictor in this process: forward time of one pair, and batched throughput.
+2. ``python -m service`` as a subprocess: HTTP latency p50/p99 at concurrency 1, and
+   throughput at concurrency 1, 4 and 16 (same pair size, npz responses).
+3. The IPC cost per pair at 384x1248: the engine's real transport (shared memory + pipe)
+   with a worker whose predictor returns at once, so only the transport is timed.
+
+It prints one table. On a small CPU the forward dominates everything; keep the request
+counts small (``--requests``) to bound the run time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import gc
+import os
+import platform
+import statistics
+import sys
+import time
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+from tests.service.helpers import ServiceProcess, metric, pair_files, random_pair  # noqa: E402
+
+# ----------------------------------------------------------------------------- null predictor (IPC)
+
+
+@dataclass
+class _Zero:
+    disparity: np.ndarray
+    uncertainty: np.ndarray
+
+
+class NullPredictor:
+    """Returns zeros at once: what is left of a batch's round trip is the transport."""
+
+    weights_id = "null"
+    random_weights = True
+
+    def __init__(self, device: str) -> None:
+        self.device = device
+
+    def predict_batch(self, lefts: Sequence[np.ndarray], rights: Sequence[np.ndarray]) -> list[_Zero]:
+        return [_Zero(np.zeros(x.shape[:2], np.float32), np.zeros(x.shape[:2], np.float32)) for x in lefts]
+
+
+def build_predictor(spec: Any) -> NullPredictor:
+    return NullPredictor(spec.device)
+
+
+async def _ipc_per_pair(height: int, width: int, batch: int, rounds: int) -> tuple[float, float]:
+    """Median IPC seconds per pair, and the mean batch round trip, through the real engine."""
+    from service.engine import Engine
+    from service.metrics import Metrics
+    from service.options import InferenceOptions
+    from service.settings import Settings
+
+    settings = Settings(
+        allow_random_weights=True,
+        max_batch_size=batch,
+        max_wait_ms=50,
+        queue_size=64,
+        worker_threads=1,
+        warmup_height=64,
+        warmup_width=64,
+    )
+    engine = Engine(settings, Metrics(), predictor_module="bench.bench_service")
+    await engine.start()
+    try:
+        while not engine.ready:
+            await asyncio.sleep(0.02)
+        pairs = [random_pair(height, width, seed=i) for i in range(batch)]
+        per_pair: list[float] = []
+        for _ in range(rounds):
+            results = await asyncio.gather(
+                *[engine.infer(lft, rgt, InferenceOptions(), time.monotonic() + 60) for lft, rgt in pairs]
+            )
+            per_pair.append(results[0].ipc_s / results[0].batch_size)
+        return statistics.median(per_pair), statistics.mean(per_pair) * batch
+    finally:
+        await engine.shutdown(grace_s=5)
+
+
+# ----------------------------------------------------------------------------- measurements
+
+
+def _percentile(values: list[float], q: float) -> float:
+    return float(np.percentile(np.asarray(values), q))
+
+
+def predictor_baseline(args: argparse.Namespace) -> dict[str, float]:
+    from model.predictor import Predictor, PredictorConfig
+
+    p = Predictor(
+        PredictorConfig(max_disparity=args.max_disparity, allow_random_weights=True, seed=0, num_threads=args.threads)
+    )
+    left, right = random_pair(args.height, args.width, seed=0)
+    p.predict(left, right)  # warm-up
+    times = []
+    for _ in range(args.forward_runs):
+        t0 = time.perf_counter()
+        p.predict(left, right)
+        times.append(time.perf_counter() - t0)
+    pairs = [random_pair(args.height, args.width, seed=i) for i in range(args.batch)]
+    t0 = time.perf_counter()
+    p.predict_batch([a for a, _ in pairs], [b for _, b in pairs])
+    batched = time.perf_counter() - t0
+    del p
+    gc.collect()
+    return {"forward_s": statistics.median(times), "batched_pairs_per_s": args.batch / batched}
+
+
+def service_runs(args: argparse.Namespace, log_dir: Path) -> dict[str, Any]:
+    server = ServiceProcess(
+        log_dir / "bench_service.log",
+        max_disparity=str(args.max_disparity),
+        worker_threads=str(args.threads),
+        max_batch_size=str(args.batch),
+        max_wait_ms=str(args.max_wait_ms),
+        queue_size="64",
+        default_timeout_s="1800",
+        max_timeout_s="1800",
+        warmup_height=str(args.height),
+        warmup_width=str(args.width),
+        log_level="warning",
+    )
+    out: dict[str, Any] = {}
+    try:
+        server.wait_ready(timeout=900)
+        files = [pair_files(*random_pair(args.height, args.width, seed=i)) for i in range(16)]
+
+        def one(i: int) -> float:
+            t0 = time.perf_counter()
+            r = server.client.post("/disparity", files=files[i % len(files)], timeout=900)
+            assert r.status_code == 200, r.text
+            return time.perf_counter() - t0
+
+        one(0)  # first request after warm-up
+        latencies = [one(i) for i in range(args.requests)]
+        out["c1_p50_s"] = _percentile(latencies, 50)
+        out["c1_p99_s"] = _percentile(latencies, 99)
+        out["c1_pairs_per_s"] = len(latencies) / sum(latencies)
+        for concurrency in (4, 16):
+            n = max(concurrency, args.requests) if concurrency == 4 else concurrency
+            with ThreadPoolExecutor(concurrency) as pool:
+                t0 = time.perf_counter()
+                list(pool.map(one, range(n)))
+                out[f"c{concurrency}_pairs_per_s"] = n / (time.perf_counter() - t0)
+        samples = server.metrics()
+        pairs = metric(samples, "cfnet_batch_size_sum")
+        out["ipc_per_pair_s"] = metric(samples, "cfnet_batch_ipc_seconds_sum") / max(pairs, 1)
+        out["mean_batch"] = pairs / max(metric(samples, "cfnet_batch_size_count"), 1)
+    finally:
+        server.stop()
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--height", type=int, default=256)
+    parser.add_argument("--width", type=int, default=512)
+    parser.add_argument("--max-disparity", type=int, default=256)
+    parser.add_argument("--threads", type=int, default=len(os.sched_getaffinity(0)))
+    parser.add_argument("--batch", type=int, default=4, help="max_batch_size of the service and the baseline")
+    parser.add_argument("--max-wait-ms", type=float, default=10.0)
+    parser.add_argument("--requests", type=int, default=5, help="requests at concurrency 1")
+    parser.add_argument("--forward-runs", type=int, default=3)
+    parser.add_argument("--ipc-height", type=int, default=384)
+    parser.add_argument("--ipc-width", type=int, default=1248)
+    parser.add_argument("--log-dir", type=Path, default=Path("/tmp"))
+    args = parser.parse_args()
+
+    t_start = time.perf_counter()
+    ipc_pair_s, ipc_batch_s = asyncio.run(_ipc_per_pair(args.ipc_height, args.ipc_width, args.batch, rounds=10))
+    print(f"IPC per pair at {args.ipc_height}x{args.ipc_width}: {1e3 * ipc_pair_s:.2f} ms", file=sys.stderr)
+    base = predictor_baseline(args)
+    print(f"predictor: {base}", file=sys.stderr)
+    svc = service_runs(args, args.log_dir)
+    print(f"service: {svc}", file=sys.stderr)
+    forward = base["forward_s"]
+
+    print(
+        f"\nmachine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs "
+        f"({len(os.sched_getaffinity(0))} usable), python {platform.python_version()}"
+    )
+    print(
+        f"CFNet random weights, max_disparity {args.max_disparity}, {args.height}x{args.width}, "
+        f"{args.threads} threads, max_batch_size {args.batch}, max_wait_ms {args.max_wait_ms}\n"
+    )
+    rows = [
+        ("predictor forward, 1 pair", f"{forward:.3f} s", ""),
+        (
+            "HTTP latency p50, concurrency 1",
+            f"{svc['c1_p50_s']:.3f} s",
+            f"+{100 * (svc['c1_p50_s'] / forward - 1):.1f}% over forward",
+        ),
+        (
+            "HTTP latency p99, concurrency 1",
+            f"{svc['c1_p99_s']:.3f} s",
+            f"+{100 * (svc['c1_p99_s'] / forward - 1):.1f}% over forward",
+        ),
+        ("predictor batched throughput", f"{base['batched_pairs_per_s']:.3f} pairs/s", f"batch {args.batch}"),
+        (
+            "HTTP throughput, concurrency 1",
+            f"{svc['c1_pairs_per_s']:.3f} pairs/s",
+            f"{100 * svc['c1_pairs_per_s'] * forward:.0f}% of 1/forward",
+        ),
+        (
+            "HTTP throughput, concurrency 4",
+            f"{svc['c4_pairs_per_s']:.3f} pairs/s",
+            f"{100 * svc['c4_pairs_per_s'] / base['batched_pairs_per_s']:.0f}% of batched",
+        ),
+        (
+            "HTTP throughput, concurrency 16",
+            f"{svc['c16_pairs_per_s']:.3f} pairs/s",
+            f"{100 * svc['c16_pairs_per_s'] / base['batched_pairs_per_s']:.0f}% of batched",
+        ),
+        (
+            f"IPC per pair, {args.height}x{args.width} (service metric)",
+            f"{1e3 * svc['ipc_per_pair_s']:.2f} ms",
+            f"{100 * svc['ipc_per_pair_s'] / forward:.3f}% of forward; mean batch {svc['mean_batch']:.1f}",
+        ),
+        (
+            f"IPC per pair, {args.ipc_height}x{args.ipc_width} (null model)",
+            f"{1e3 * ipc_pair_s:.2f} ms",
+            f"batch of {args.batch}: {1e3 * ipc_batch_s:.1f} ms round trip",
+        ),
+    ]
+    width = max(len(r[0]) for r in rows)
+    print(f"| {'measure'.ljust(width)} | value | note |")
+    print(f"|{'-' * (width + 2)}|---|---|")
+    for name, value, note in rows:
+        print(f"| {name.ljust(width)} | {value} | {note} |")
+    print(f"\n(total benchmark time {time.perf_counter() - t_start:.0f} s)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,91 @@
+"""Transport-neutral request options, deadlines and the depth / validity post-processing."""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from service.errors import InvalidParameterError
+from service.settings import Settings
+
+
+def _finite(name: str, value: float) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise InvalidParameterError(f"{name} must be a number, got {value!r}")
+    if not math.isfinite(value):
+        raise InvalidParameterError(f"{name} must be finite, got {value!r}")
+    return float(value)
+
+
+@dataclass(frozen=True)
+class InferenceOptions:
+    """What a request asks for beyond disparity and uncertainty.
+
+    ``focal_px`` and ``baseline_m`` together add a depth map (metres); ``max_uncertainty``
+    adds a validity mask (uncertainty <= the threshold) and zeroes masked depth.
+    """
+
+    focal_px: float | None = None
+    baseline_m: float | None = None
+    max_uncertainty: float | None = None
+
+    @classmethod
+    def create(
+        cls,
+        focal_px: float | None = None,
+        baseline_m: float | None = None,
+        max_uncertainty: float | None = None,
+    ) -> InferenceOptions:
+        """Validated options; raises :class:`InvalidParameterError` naming the bad value."""
+        if (focal_px is None) != (baseline_m is None):
+            raise InvalidParameterError(
+                f"focal_px and baseline_m go together (got focal_px={focal_px}, baseline_m={baseline_m})"
+            )
+        if focal_px is not None and _finite("focal_px", focal_px) <= 0:
+            raise InvalidParameterError(f"focal_px must be > 0, got {focal_px}")
+        if baseline_m is not None and _finite("baseline_m", baseline_m) <= 0:
+            raise InvalidParameterError(f"baseline_m must be > 0, got {baseline_m}")
+        if max_uncertainty is not None and _finite("max_uncertainty", max_uncertainty) < 0:
+            raise InvalidParameterError(f"max_uncertainty must be >= 0, got {max_uncertainty}")
+        return cls(
+            focal_px=None if focal_px is None else float(focal_px),
+            baseline_m=None if baseline_m is None else float(baseline_m),
+            max_uncertainty=None if max_uncertainty is None else float(max_uncertainty),
+        )
+
+    @property
+    def wants_depth(self) -> bool:
+        return self.focal_px is not None and self.baseline_m is not None
+
+
+def resolve_deadline(timeout_s: float | None, settings: Settings, now: float | None = None) -> float:
+    """Absolute ``time.monotonic()`` deadline for a request's ``timeout_s`` (default if None)."""
+    start = time.monotonic() if now is None else now
+    if timeout_s is None:
+        return start + settings.default_timeout_s
+    value = _finite("timeout_s", timeout_s)
+    if value <= 0:
+        raise InvalidParameterError(f"timeout_s must be > 0, got {timeout_s}")
+    if value > settings.max_timeout_s:
+        raise InvalidParameterError(f"timeout_s {timeout_s} exceeds the maximum of {settings.max_timeout_s}")
+    return start + value
+
+
+def validity_mask(uncertainty: np.ndarray, max_uncertainty: float) -> np.ndarray:
+    """True where the uncertainty (px) is at most ``max_uncertainty``."""
+    return np.asarray(uncertainty <= max_uncertainty)
+
+
+def depth_from_disparity(
+    disparity: np.ndarray, focal_px: float, baseline_m: float, valid: np.ndarray | None = None
+) -> np.ndarray:
+    """float32 depth in metres, ``f * B / d``; 0 where ``d <= 0`` or ``valid`` is false."""
+    positive = disparity > 0
+    depth = np.zeros(disparity.shape, dtype=np.float32)
+    np.divide(np.float32(focal_px * baseline_m), disparity, out=depth, where=positive)
+    if valid is not None:
+        depth[~valid] = 0.0
+    return depth

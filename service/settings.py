@@ -1,0 +1,157 @@
+"""The service's one settings object.
+
+Every field is an environment variable with the ``CFNET_`` prefix (``CFNET_HTTP_PORT``) and
+a command-line flag (``--http-port``); flags win over the environment, which wins over the
+defaults. Build it in ``main`` with :func:`load_settings` and pass it down; nothing reads
+it at import time.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import Field, field_validator, model_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+
+def available_cores() -> int:
+    """Number of CPU cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        return os.cpu_count() or 1
+
+
+class Settings(BaseSettings):
+    """Configuration of ``python -m service``."""
+
+    model_config = SettingsConfigDict(
+        env_prefix="CFNET_",
+        cli_kebab_case=True,
+        cli_implicit_flags=True,
+        extra="ignore",
+        frozen=True,
+    )
+
+    host: str = Field("127.0.0.1", description="address the HTTP (and gRPC) servers bind to")
+    http_port: int = Field(8080, ge=0, le=65535, description="HTTP port (0: pick a free one)")
+    grpc_port: int = Field(
+        50051, ge=0, le=65535, description="gRPC port, used by the gRPC front-end (0: pick a free one)"
+    )
+    checkpoint: Path | None = Field(
+        None, description="CFNet checkpoint to load (the authors' .ckpt or one saved by model/)"
+    )
+    allow_random_weights: bool = Field(
+        False,
+        description="run on random weights when no --checkpoint is given (tests, benchmarks); outputs are meaningless",
+    )
+    seed: int = Field(0, ge=0, description="seed of the random weights")
+    devices: Annotated[list[str], NoDecode] = Field(
+        ["cpu"], description="comma-separated devices, one worker process each: cpu, cuda:0,cuda:1"
+    )
+    max_disparity: int = Field(256, ge=32, description="maximum disparity of the network, a multiple of 32")
+    activation: Literal["mish", "relu"] = Field("mish", description="activation the weights were trained with")
+    precision: Literal["fp32", "bf16", "fp16"] = Field(
+        "fp32", description="inference precision; bf16 and fp16 (autocast) on CUDA only"
+    )
+    max_batch_size: int = Field(4, ge=1, le=256, description="most pairs of one padded shape in a batch")
+    max_wait_ms: float = Field(
+        10.0, ge=0, le=10_000, description="longest wait after a batch's first request for more to join"
+    )
+    queue_size: int = Field(64, ge=1, description="most requests waiting for a worker; beyond it: 429")
+    default_timeout_s: float = Field(30.0, gt=0, description="deadline of a request that gives no timeout_s")
+    max_timeout_s: float = Field(120.0, gt=0, description="largest timeout_s a request may ask for")
+    max_image_pixels: int = Field(4_194_304, ge=64 * 64, description="most pixels per image (checked before decoding)")
+    max_upload_bytes: int = Field(
+        64 * 1024 * 1024, ge=1024, description="most bytes of one request body (both images and fields)"
+    )
+    log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="log level")
+    log_format: Literal["text", "json"] = Field("text", description="log lines as text or JSON")
+    worker_threads: int | None = Field(
+        None,
+        ge=1,
+        description="intra-op threads of each worker (null: the cores this process may use, "
+        "split between the CPU workers)",
+    )
+    omp_wait_policy: Literal["PASSIVE", "ACTIVE"] = Field(
+        "PASSIVE", description="OMP_WAIT_POLICY of the workers; ACTIVE spins idle OpenMP threads"
+    )
+    decode_threads: int = Field(2, ge=1, le=64, description="threads that decode and encode images in the front-end")
+    warmup_height: int = Field(256, ge=64, description="height of the warm-up pair a new worker runs")
+    warmup_width: int = Field(512, ge=64, description="width of the warm-up pair a new worker runs")
+    worker_start_timeout_s: float = Field(
+        600.0, gt=0, description="longest a worker may take to load and warm up before it is restarted"
+    )
+    batches_per_worker: int = Field(
+        1, ge=1, le=8, description="batches handed to one worker at a time (>1 overlaps IPC with compute)"
+    )
+    shutdown_grace_s: float = Field(130.0, ge=0, description="longest SIGTERM waits for accepted requests to finish")
+    grpc_max_message_bytes: int = Field(
+        64 * 1024 * 1024,
+        ge=1024,
+        description="largest gRPC message either way (a 1080p float32 map is 8 MB); beyond it: RESOURCE_EXHAUSTED",
+    )
+    grpc_keepalive_time_s: float = Field(
+        20.0, gt=0, description="gRPC keepalive ping interval on idle connections (robots on flaky Wi-Fi)"
+    )
+    grpc_keepalive_timeout_s: float = Field(
+        10.0, gt=0, description="a gRPC connection whose keepalive ping is not answered within this is closed"
+    )
+    grpc_stream_window: int = Field(
+        8, ge=1, le=1024, description="frames of one gRPC stream in flight at a time (decoding, queued or running)"
+    )
+
+    @field_validator("devices", mode="before")
+    @classmethod
+    def _split_devices(cls, value: object) -> object:
+        if isinstance(value, str):
+            return [part.strip() for part in value.split(",") if part.strip()]
+        return value
+
+    @field_validator("devices")
+    @classmethod
+    def _check_devices(cls, value: list[str]) -> list[str]:
+        if not value:
+            raise ValueError("at least one device is needed")
+        for device in value:
+            if device != "cpu" and device != "cuda" and not (device.startswith("cuda:") and device[5:].isdigit()):
+                raise ValueError(f"device {device!r} is not cpu, cuda or cuda:N")
+        return value
+
+    @field_validator("max_disparity")
+    @classmethod
+    def _check_max_disparity(cls, value: int) -> int:
+        if value % 32:
+            raise ValueError(f"max_disparity {value} is not a multiple of 32")
+        return value
+
+    @model_validator(mode="after")
+    def _check_consistency(self) -> Settings:
+        if self.default_timeout_s > self.max_timeout_s:
+            raise ValueError(f"default_timeout_s {self.default_timeout_s} exceeds max_timeout_s {self.max_timeout_s}")
+        if self.precision != "fp32" and any(d == "cpu" for d in self.devices):
+            raise ValueError(f"precision {self.precision} needs CUDA devices, got {','.join(self.devices)}")
+        if self.checkpoint is None and not self.allow_random_weights:
+            raise ValueError(
+                "no checkpoint: pass --checkpoint PATH, or --allow-random-weights to serve random "
+                "weights (meaningless outputs, for tests and benchmarks)"
+            )
+        if self.checkpoint is not None and not self.checkpoint.is_file():
+            raise ValueError(f"checkpoint {str(self.checkpoint)!r} is not a file")
+        return self
+
+    def threads_per_worker(self) -> int:
+        """Intra-op threads of each worker: the setting, or the cores split between CPU workers."""
+        if self.worker_threads is not None:
+            return self.worker_threads
+        cpu_workers = sum(1 for d in self.devices if d == "cpu")
+        return max(1, available_cores() // max(1, cpu_workers))
+
+
+def load_settings(argv: Sequence[str] | None = None) -> Settings:
+    """Settings from the defaults, the ``CFNET_`` environment and the command line ``argv``."""
+    args = list(argv) if argv is not None else []
+    return Settings(_cli_parse_args=args, _cli_prog_name="python -m service")  # type: ignore[call-arg]

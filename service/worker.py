@@ -1,0 +1,204 @@
+"""The worker process: owns one predictor on one device and runs the batches it is sent.
+
+This module is imported by the front-end (to name the process target) and must stay
+torch-free at module level: :func:`worker_main` sets the OpenMP/MKL thread environment
+first and only then imports :mod:`model.predictor`.
+
+Protocol over the duplex pipe (small tuples only; images travel in shared memory):
+
+* worker -> front-end: ``("loaded", info)``, ``("ready", info)``, ``("fatal", message)``,
+  ``("result", batch_id, info)``, ``("error", batch_id, kind, message)``
+* front-end -> worker: ``("batch", batch_id, slot_name, layout, live_slot_names)``, ``("stop",)``
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import os
+import signal
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from multiprocessing.connection import Connection
+from typing import Any, Protocol
+
+import numpy as np
+
+from service.logs import configure_logging
+from service.shm import BatchLayout, SlotAttacher, image_view, map_view
+
+logger = logging.getLogger(__name__)
+
+DEFAULT_PREDICTOR = "model.predictor"
+
+#: Exit code of a worker that cannot build its predictor (bad checkpoint, no CUDA): not restarted.
+EXIT_FATAL = 3
+
+
+class PairPrediction(Protocol):
+    disparity: np.ndarray
+    uncertainty: np.ndarray
+
+
+class BatchPredictor(Protocol):
+    weights_id: str
+    random_weights: bool
+    device: str
+
+    def predict_batch(self, lefts: Sequence[np.ndarray], rights: Sequence[np.ndarray]) -> Sequence[PairPrediction]: ...
+
+
+@dataclass(frozen=True)
+class WorkerSpec:
+    """Everything a worker process needs (picklable; sent through ``spawn``)."""
+
+    index: int
+    device: str
+    checkpoint: str | None
+    allow_random_weights: bool
+    seed: int
+    max_disparity: int
+    activation: str
+    precision: str
+    num_threads: int
+    omp_wait_policy: str
+    warmup_shape: tuple[int, int]
+    log_level: str
+    log_format: str
+    #: Module with the predictor: ``model.predictor``, or a test module exposing
+    #: ``build_predictor(spec) -> BatchPredictor`` (used by the engine's own tests).
+    predictor_module: str = DEFAULT_PREDICTOR
+
+
+def thread_environment(spec: WorkerSpec) -> dict[str, str]:
+    """Environment that pins the worker's OpenMP/MKL pools (read when torch loads)."""
+    n = str(spec.num_threads)
+    return {
+        "OMP_NUM_THREADS": n,
+        "MKL_NUM_THREADS": n,
+        "OPENBLAS_NUM_THREADS": n,
+        "OMP_WAIT_POLICY": spec.omp_wait_policy,
+    }
+
+
+def build_predictor(spec: WorkerSpec) -> BatchPredictor:
+    """The predictor of ``spec`` (imports torch through ``model.predictor``)."""
+    module = importlib.import_module(spec.predictor_module)
+    if spec.predictor_module != DEFAULT_PREDICTOR:
+        predictor: BatchPredictor = module.build_predictor(spec)
+        return predictor
+    config = module.PredictorConfig(
+        max_disparity=spec.max_disparity,
+        activation=spec.activation,
+        device=spec.device,
+        precision=spec.precision,
+        checkpoint=spec.checkpoint,
+        allow_random_weights=spec.allow_random_weights,
+        seed=spec.seed,
+        num_threads=spec.num_threads,
+    )
+    real: BatchPredictor = module.Predictor(config)
+    return real
+
+
+def warmup_pair(shape: tuple[int, int], seed: int = 1234) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    left = rng.integers(0, 256, size=(*shape, 3), dtype=np.uint8)
+    return left, np.roll(left, -4, axis=1)
+
+
+def _run_batch(predictor: BatchPredictor, attacher: SlotAttacher, conn: Connection, msg: tuple[Any, ...]) -> None:
+    _, batch_id, slot_name, layout, live = msg
+    assert isinstance(layout, BatchLayout)
+    try:
+        attacher.forget(set(live))
+        buf = attacher.get(slot_name)
+        t0 = time.perf_counter()
+        lefts = [image_view(buf, p, "left") for p in layout.pairs]
+        rights = [image_view(buf, p, "right") for p in layout.pairs]
+        t1 = time.perf_counter()
+        predictions = predictor.predict_batch(lefts, rights)
+        t2 = time.perf_counter()
+        if len(predictions) != len(layout.pairs):
+            raise RuntimeError(f"predictor returned {len(predictions)} results for {len(layout.pairs)} pairs")
+        for pair, prediction in zip(layout.pairs, predictions, strict=True):
+            map_view(buf, pair, "disparity")[...] = prediction.disparity
+            map_view(buf, pair, "uncertainty")[...] = prediction.uncertainty
+        del lefts, rights, predictions
+        t3 = time.perf_counter()
+    except ValueError as exc:  # model.predictor.InputError is a ValueError
+        logger.warning("batch %d refused by the predictor: %s", batch_id, exc)
+        conn.send(("error", batch_id, "input", str(exc)))
+        return
+    except Exception as exc:
+        logger.exception("batch %d failed", batch_id)
+        conn.send(("error", batch_id, "runtime", f"{type(exc).__name__}: {exc}"))
+        return
+    conn.send(("result", batch_id, {"predict_s": t2 - t1, "worker_io_s": (t1 - t0) + (t3 - t2)}))
+
+
+def worker_main(spec: WorkerSpec, conn: Connection) -> None:
+    """Process target: build the predictor, warm up, then serve batches until told to stop."""
+    os.environ.update(thread_environment(spec))
+    configure_logging(spec.log_level, spec.log_format)
+    # Ctrl-C (and systemd's SIGTERM) reach the whole process group: the front-end decides
+    # when workers stop, so that a draining front-end can finish its batches. A worker
+    # whose front-end dies sees its pipe close and exits.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    t0 = time.perf_counter()
+    try:
+        predictor = build_predictor(spec)
+    except Exception as exc:
+        logger.exception("worker %d on %s cannot build its predictor", spec.index, spec.device)
+        conn.send(("fatal", f"{type(exc).__name__}: {exc}"))
+        conn.close()
+        sys.exit(EXIT_FATAL)
+    load_s = time.perf_counter() - t0
+    conn.send(
+        (
+            "loaded",
+            {
+                "weights_id": predictor.weights_id,
+                "random_weights": predictor.random_weights,
+                "device": predictor.device,
+                "pid": os.getpid(),
+                "load_s": load_s,
+                "threads": spec.num_threads,
+            },
+        )
+    )
+    t1 = time.perf_counter()
+    left, right = warmup_pair(spec.warmup_shape)
+    predictor.predict_batch([left], [right])
+    warmup_s = time.perf_counter() - t1
+    logger.info(
+        "worker %d ready on %s: weights %s, load %.2f s, warm-up %dx%d %.2f s, %d threads",
+        spec.index,
+        predictor.device,
+        predictor.weights_id,
+        load_s,
+        *spec.warmup_shape,
+        warmup_s,
+        spec.num_threads,
+    )
+    conn.send(("ready", {"warmup_s": warmup_s}))
+    attacher = SlotAttacher()
+    try:
+        while True:
+            try:
+                msg = conn.recv()
+            except (EOFError, OSError):
+                logger.warning("worker %d: front-end went away, exiting", spec.index)
+                break
+            if msg[0] == "stop":
+                break
+            if msg[0] == "batch":
+                _run_batch(predictor, attacher, conn, msg)
+            else:
+                logger.error("worker %d: unknown message %r", spec.index, msg[0])
+    finally:
+        attacher.close()
+        conn.close()

@@ -1,0 +1,118 @@
+"""Overload, deadlines, a killed worker and a draining SIGTERM, on the real service."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+
+import httpx
+import numpy as np
+import pytest
+
+from tests.service.helpers import ServiceProcess, metric, pair_files, random_pair
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServiceProcess]:
+    proc = ServiceProcess(
+        tmp_path_factory.mktemp("resilience") / "service.log",
+        max_batch_size="1",
+        max_wait_ms="0",
+        queue_size="2",
+        warmup_height="64",
+        warmup_width="64",
+    )
+    try:
+        proc.wait_ready()
+        yield proc
+    finally:
+        assert proc.stop() == 0, proc.log()
+
+
+def post(client: httpx.Client, pair: tuple[np.ndarray, np.ndarray], **data: object) -> httpx.Response:
+    return client.post("/disparity", files=pair_files(*pair), data={k: str(v) for k, v in data.items()})
+
+
+def test_overload_gets_429_with_retry_after(server: ServiceProcess) -> None:
+    before = server.metrics()
+    pairs = [random_pair(64, 64, seed=i) for i in range(8)]
+    with ThreadPoolExecutor(8) as pool:
+        responses = list(pool.map(lambda p: post(server.client, p), pairs))
+    statuses = sorted(r.status_code for r in responses)
+    assert set(statuses) <= {200, 429} and statuses.count(200) >= 3 and 429 in statuses, statuses
+    for r in responses:
+        if r.status_code == 429:
+            assert r.json()["error"] == "overloaded" and int(r.headers["retry-after"]) >= 1
+    assert post(server.client, pairs[0]).status_code == 200
+    after = server.metrics()
+    rejected = metric(after, "cfnet_overload_rejections_total") - metric(before, "cfnet_overload_rejections_total")
+    assert rejected == statuses.count(429)
+
+
+def test_expired_deadline_gets_504(server: ServiceProcess) -> None:
+    before = server.metrics()
+    with ThreadPoolExecutor(2) as pool:
+        busy = pool.submit(post, server.client, random_pair(64, 64, seed=1))
+        time.sleep(0.3)  # the first request is in the worker now
+        late = post(server.client, random_pair(64, 64, seed=2), timeout_s=0.3)
+        assert late.status_code == 504, late.text
+        assert late.json()["error"] == "deadline_exceeded"
+        assert busy.result().status_code == 200
+    assert post(server.client, random_pair(64, 64, seed=3)).status_code == 200
+    after = server.metrics()
+    assert metric(after, "cfnet_deadline_expired_total") - metric(before, "cfnet_deadline_expired_total") == 1
+
+
+def test_killed_worker_fails_fast_then_the_service_recovers(server: ServiceProcess) -> None:
+    (old_pid,) = server.worker_pids()
+    with ThreadPoolExecutor(1) as pool:
+        job = pool.submit(post, server.client, random_pair(128, 256, seed=4))
+        time.sleep(0.5)  # in the worker (a 128x256 forward takes seconds here)
+        killed = time.monotonic()
+        os.kill(old_pid, signal.SIGKILL)
+        r = job.result(timeout=30)
+    assert r.status_code == 503, r.text
+    assert r.json()["error"] == "worker_crashed"
+    assert time.monotonic() - killed < 2.0
+    assert server.client.get("/readyz").status_code == 503
+    refused = post(server.client, random_pair(64, 64, seed=5))
+    assert refused.status_code == 503 and refused.json()["error"] == "no_worker_ready"
+    server.wait_ready(timeout=120)
+    (new_pid,) = server.worker_pids()
+    assert new_pid != old_pid
+    assert post(server.client, random_pair(64, 64, seed=6)).status_code == 200
+    samples = server.metrics()
+    assert metric(samples, "cfnet_worker_restarts_total", device="cpu") == 1
+    assert metric(samples, "cfnet_workers_ready") == 1
+
+
+def test_sigterm_under_load_finishes_every_accepted_request(tmp_path_factory: pytest.TempPathFactory) -> None:
+    proc = ServiceProcess(
+        tmp_path_factory.mktemp("sigterm") / "service.log", max_batch_size="2", max_wait_ms="50", queue_size="16"
+    )
+    try:
+        proc.wait_ready()
+        n = 5
+        with ThreadPoolExecutor(n) as pool:
+            jobs = [pool.submit(post, proc.client, random_pair(64, 128, seed=40 + i)) for i in range(n)]
+            end = time.monotonic() + 30
+            while metric(proc.metrics(), "cfnet_requests_in_flight") < n:
+                assert time.monotonic() < end, "requests were not accepted"
+                time.sleep(0.02)
+            proc.proc.send_signal(signal.SIGTERM)
+            time.sleep(0.3)
+            with httpx.Client(base_url=proc.url, timeout=5) as fresh:
+                try:
+                    status = fresh.get("/readyz").status_code
+                except httpx.TransportError:
+                    status = None  # no longer listening: also not ready
+                assert status in (None, 503)
+            responses = [job.result(timeout=120) for job in jobs]
+        assert [r.status_code for r in responses] == [200] * n, [r.text for r in responses]
+        assert proc.proc.wait(timeout=60) == 0
+        assert "draining" in proc.log()
+    finally:
+        proc.stop()
