@@ -35,10 +35,15 @@ class InputError(ValueError):
 
 @dataclass(frozen=True)
 class PredictorConfig:
-    """How to build and run the network; see docs/CONTRACTS.md."""
+    """How to build and run the network; see docs/CONTRACTS.md.
 
-    max_disparity: int = 256
-    activation: Activation = "mish"
+    ``max_disparity`` and ``activation`` may be None: then they come from the checkpoint's
+    ``cfnet`` metadata (written by ``python -m model.train export``) when it records them, else
+    256 and "mish" (the authors' settings and released models).
+    """
+
+    max_disparity: int | None = 256
+    activation: Activation | None = "mish"
     device: str = "cpu"
     precision: Precision = "fp32"
     checkpoint: str | None = None
@@ -48,7 +53,7 @@ class PredictorConfig:
     optimize: bool = True
 
     def __post_init__(self) -> None:
-        CFNetConfig(self.max_disparity, self.activation)  # validates both
+        CFNetConfig(self.max_disparity or 256, self.activation or "mish")  # validates both
         if self.precision not in ("fp32", "bf16", "fp16"):
             raise ValueError(f"precision must be fp32, bf16 or fp16, got {self.precision!r}")
         if self.precision != "fp32" and not self.device.startswith("cuda"):
@@ -114,14 +119,21 @@ class Predictor:
         self.device = str(torch.device(config.device))
         if self.device.startswith("cuda") and not torch.cuda.is_available():
             raise ValueError(f"device {config.device!r} asked for but CUDA is not available")
-        net_cfg = CFNetConfig(config.max_disparity, config.activation)
+        ck = load_checkpoint(config.checkpoint, map_location="cpu") if config.checkpoint is not None else None
+        meta = ck.extra.get("cfnet", {}) if ck is not None else {}
+        meta = meta if isinstance(meta, dict) else {}
+        max_disparity = config.max_disparity or int(meta.get("trained_max_disparity", 256))
+        activation: Activation = config.activation or meta.get("activation", "mish")
+        net_cfg = CFNetConfig(max_disparity, activation)
         if model is None:
             torch.manual_seed(config.seed)
             model = CFNet(net_cfg)
         elif model.config != net_cfg:
             raise ValueError(f"model config {model.config} differs from predictor config {net_cfg}")
-        if config.checkpoint is not None:
-            ck = load_checkpoint(config.checkpoint, map_location="cpu")
+        self.max_disparity = max_disparity
+        self.activation = activation
+        self.checkpoint_meta: dict[str, object] = dict(meta)
+        if ck is not None:
             load_into(model, ck.state_dict)
             self.weights_id = ck.weights_id
             self.random_weights = False

@@ -423,8 +423,8 @@ class Engine:
         weights_id = loaded[0]["weights_id"] if loaded else (f"random-seed{s.seed}" if s.checkpoint is None else None)
         info: dict[str, Any] = {
             "architecture": "CFNet",
-            "max_disparity": s.max_disparity,
-            "activation": s.activation,
+            "max_disparity": loaded[0].get("max_disparity", s.max_disparity) if loaded else s.max_disparity,
+            "activation": loaded[0].get("activation", s.activation) if loaded else s.activation,
             "precision": s.precision,
             "weights_id": weights_id,
             "random_weights": s.checkpoint is None,

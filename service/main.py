@@ -30,11 +30,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_BAD_SETTINGS
     configure_logging(settings.log_level, settings.log_format)
     logger.info(
-        "starting: http %s:%d, devices %s, max_disparity %d, batch <= %d, wait <= %.1f ms, queue %d",
+        "starting: http %s:%d, devices %s, checkpoint %s, max_disparity %s, batch <= %d, wait <= %.1f ms, queue %d",
         settings.host,
         settings.http_port,
         ",".join(settings.devices),
-        settings.max_disparity,
+        settings.checkpoint or "none (random weights)",
+        settings.max_disparity or "from the checkpoint",
         settings.max_batch_size,
         settings.max_wait_ms,
         settings.queue_size,

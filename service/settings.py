@@ -16,6 +16,14 @@ from typing import Annotated, Literal
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+#: The weights the repository ships (trained by ``python -m model.train``; see docs/training.md).
+SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[1] / "weights" / "cfnet_synthetic.fp16.pt"
+
+
+def shipped_checkpoint() -> Path | None:
+    """The shipped weights when the file is there (a source checkout or the Docker image), else None."""
+    return SHIPPED_CHECKPOINT if SHIPPED_CHECKPOINT.is_file() else None
+
 
 def available_cores() -> int:
     """Number of CPU cores this process may run on."""
@@ -42,18 +50,28 @@ class Settings(BaseSettings):
         50051, ge=0, le=65535, description="gRPC port, used by the gRPC front-end (0: pick a free one)"
     )
     checkpoint: Path | None = Field(
-        None, description="CFNet checkpoint to load (the authors' .ckpt or one saved by model/)"
+        default_factory=lambda: shipped_checkpoint(),
+        description="CFNet checkpoint to load (the authors' .ckpt or one saved by model/); default: the "
+        "shipped weights/cfnet_synthetic.fp16.pt when present. An empty value means none",
     )
     allow_random_weights: bool = Field(
         False,
-        description="run on random weights when no --checkpoint is given (tests, benchmarks); outputs are meaningless",
+        description="serve random weights unless --checkpoint is given explicitly (tests, benchmarks); "
+        "outputs are meaningless",
     )
     seed: int = Field(0, ge=0, description="seed of the random weights")
     devices: Annotated[list[str], NoDecode] = Field(
         ["cpu"], description="comma-separated devices, one worker process each: cpu, cuda:0,cuda:1"
     )
-    max_disparity: int = Field(256, ge=32, description="maximum disparity of the network, a multiple of 32")
-    activation: Literal["mish", "relu"] = Field("mish", description="activation the weights were trained with")
+    max_disparity: int | None = Field(
+        None,
+        ge=32,
+        description="maximum disparity of the network, a multiple of 32 (null: the checkpoint's own, "
+        "recorded by model.train export, else 256)",
+    )
+    activation: Literal["mish", "relu"] | None = Field(
+        None, description="activation the weights were trained with (null: the checkpoint's own, else mish)"
+    )
     precision: Literal["fp32", "bf16", "fp16"] = Field(
         "fp32", description="inference precision; bf16 and fp16 (autocast) on CUDA only"
     )
@@ -121,10 +139,25 @@ class Settings(BaseSettings):
                 raise ValueError(f"device {device!r} is not cpu, cuda or cuda:N")
         return value
 
+    @model_validator(mode="before")
+    @classmethod
+    def _random_unless_explicit(cls, data: object) -> object:
+        # --allow-random-weights overrides the shipped default checkpoint, not an explicit one.
+        if isinstance(data, dict) and "checkpoint" not in data:
+            flag = data.get("allow_random_weights")
+            if flag is True or (isinstance(flag, str) and flag.lower() in ("1", "true", "yes", "on")):
+                return {**data, "checkpoint": None}
+        return data
+
+    @field_validator("checkpoint", mode="before")
+    @classmethod
+    def _empty_checkpoint(cls, value: object) -> object:
+        return None if value == "" else value
+
     @field_validator("max_disparity")
     @classmethod
-    def _check_max_disparity(cls, value: int) -> int:
-        if value % 32:
+    def _check_max_disparity(cls, value: int | None) -> int | None:
+        if value is not None and value % 32:
             raise ValueError(f"max_disparity {value} is not a multiple of 32")
         return value
 

@@ -59,8 +59,8 @@ class WorkerSpec:
     checkpoint: str | None
     allow_random_weights: bool
     seed: int
-    max_disparity: int
-    activation: str
+    max_disparity: int | None
+    activation: str | None
     precision: str
     num_threads: int
     omp_wait_policy: str
@@ -164,6 +164,8 @@ def worker_main(spec: WorkerSpec, conn: Connection) -> None:
                 "weights_id": predictor.weights_id,
                 "random_weights": predictor.random_weights,
                 "device": predictor.device,
+                "max_disparity": getattr(predictor, "max_disparity", spec.max_disparity),
+                "activation": getattr(predictor, "activation", spec.activation),
                 "pid": os.getpid(),
                 "load_s": load_s,
                 "threads": spec.num_threads,

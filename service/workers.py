@@ -223,7 +223,7 @@ class WorkerHandle:
             self.info = dict(msg[1])
             self._model_labels = (
                 str(self.info["weights_id"]),
-                str(self.spec.max_disparity),
+                str(self.info.get("max_disparity", self.spec.max_disparity)),
                 str(self.info["device"]),
                 str(bool(self.info["random_weights"])).lower(),
             )

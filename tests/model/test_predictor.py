@@ -141,3 +141,16 @@ def test_batch_of_one_padded_shape_with_different_sizes(predictor: Predictor) ->
         assert d.mean() <= 0.05 and (d > 1).mean() <= 0.01
     with pytest.raises(InputError, match="padded shape"):
         predictor.predict_batch([a[0], _pair(100, 130)[0]], [a[1], _pair(100, 130)[1]])
+
+
+def test_checkpoint_metadata_sets_max_disparity_and_activation(tmp_path: Path) -> None:
+    net = CFNet(CFNetConfig(max_disparity=64, activation="relu"))
+    meta = {"trained_max_disparity": 64, "activation": "relu"}
+    save_checkpoint(tmp_path / "w.pt", net, extra={"cfnet": meta}, dtype=torch.float16)
+    p = Predictor(PredictorConfig(max_disparity=None, activation=None, checkpoint=str(tmp_path / "w.pt")))
+    assert (p.max_disparity, p.activation, p.model.config.activation) == (64, "relu", "relu")
+    explicit = Predictor(PredictorConfig(max_disparity=128, activation=None, checkpoint=str(tmp_path / "w.pt")))
+    assert explicit.max_disparity == 128  # an explicit setting wins over the metadata
+    plain = tmp_path / "plain.pt"
+    torch.save(net.state_dict(), plain)  # no metadata (like the authors' files): the reference defaults
+    assert Predictor(PredictorConfig(max_disparity=None, activation=None, checkpoint=str(plain))).max_disparity == 256

@@ -7,6 +7,7 @@ import io
 import struct
 import time
 import zlib
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -175,7 +176,7 @@ def test_settings_env_and_flags(monkeypatch: pytest.MonkeyPatch) -> None:
 def test_settings_refuse_bad_values(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.delenv("CFNET_ALLOW_RANDOM_WEIGHTS", raising=False)
     with pytest.raises(ValidationError, match="allow-random-weights"):
-        Settings()
+        Settings(checkpoint=None)
     for kwargs, match in [
         ({"max_disparity": 100}, "multiple of 32"),
         ({"devices": "tpu"}, "not cpu"),
@@ -185,6 +186,26 @@ def test_settings_refuse_bad_values(monkeypatch: pytest.MonkeyPatch) -> None:
     ]:
         with pytest.raises(ValidationError, match=match):
             Settings(allow_random_weights=True, **kwargs)  # type: ignore[arg-type]
+
+
+def test_shipped_checkpoint_is_the_default_unless_random_is_asked(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import service.settings as settings_module
+
+    monkeypatch.delenv("CFNET_ALLOW_RANDOM_WEIGHTS", raising=False)
+    monkeypatch.delenv("CFNET_CHECKPOINT", raising=False)
+    shipped = tmp_path / "cfnet_synthetic.fp16.pt"
+    monkeypatch.setattr(settings_module, "SHIPPED_CHECKPOINT", shipped)
+    with pytest.raises(ValidationError, match="allow-random-weights"):
+        load_settings([])  # nothing shipped, nothing asked: refuse to guess
+    shipped.write_bytes(b"weights")
+    assert load_settings([]).checkpoint == shipped
+    assert load_settings(["--allow-random-weights"]).checkpoint is None
+    other = tmp_path / "mine.ckpt"
+    other.write_bytes(b"weights")
+    assert load_settings(["--allow-random-weights", "--checkpoint", str(other)]).checkpoint == other
+    assert load_settings([]).max_disparity is None  # resolved from the checkpoint by the worker
 
 
 def test_padded_shape() -> None:
