@@ -112,6 +112,9 @@ class CFNet(nn.Module):
         self.classif1 = output_head(32, a)
         self.classif2 = output_head(32, a)
 
+        # Run the siamese extractor once on both images (set by model.fast for inference; the
+        # reference makes two calls, which is what training and the exact path do).
+        self.batch_siamese = False
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
@@ -209,6 +212,12 @@ class CFNet(nn.Module):
         self, left: torch.Tensor, right: torch.Tensor
     ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
         self.check_input(left, right)
+        if self.batch_siamese:
+            # One call on [left; right] (2B images): bigger convs run faster; eval-mode BN makes the
+            # two halves independent, so only the summation order can differ from two calls.
+            both = self.feature_extraction(torch.cat((left, right), 0))
+            b = left.shape[0]
+            return {k: v[:b] for k, v in both.items()}, {k: v[b:] for k, v in both.items()}
         return self.feature_extraction(left), self.feature_extraction(right)
 
     # ------------------------------------------------------------------ contracts

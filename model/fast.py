@@ -7,6 +7,8 @@
     (NDHWC) tensors. PyTorch's own dispatch sends 3D convs whose B·C·D·H ≤ 20480 to a slow
     reference kernel (a heuristic written for 2D convs), which is most of CFNet's 1/16, 1/32 and
     cascade convs at batch 1, and all of its transposed convs;
+  * on CPU, 2D convs run on channels-last (NHWC) tensors, oneDNN's native layout;
+  * the siamese feature extractor runs once on [left; right] instead of twice;
   * Mish uses PyTorch's fused ``F.mish`` kernel instead of three passes.
 The parameter-free structure and the cascade are untouched, so the outputs agree with the
 reference to float rounding; the cascade's integer planes can turn a last-bit difference into a
@@ -71,8 +73,7 @@ class FusedConv(nn.Module):
         else:
             w = conv.weight.detach().clone()
             b = torch.zeros(w.shape[1] if self.transposed else w.shape[0], dtype=w.dtype, device=w.device)
-        if self.dims == 3:
-            w = w.contiguous(memory_format=_CL3D)
+        w = w.contiguous(memory_format=_CL3D if self.dims == 3 else torch.channels_last)
         self.weight = nn.Parameter(w, requires_grad=False)
         self.bias = nn.Parameter(b, requires_grad=False)
         self.stride: list[int] = [int(v) for v in conv.stride]
@@ -96,8 +97,11 @@ class FusedConv(nn.Module):
             return F.conv_transpose3d(
                 x, self.weight, self.bias, self.stride, self.padding, self.output_padding, self.groups, self.dilation
             )
-        conv = F.conv3d if self.dims == 3 else F.conv2d
-        return conv(x, self.weight, self.bias, self.stride, self.padding, self.dilation, self.groups)
+        if self.dims == 3:
+            return F.conv3d(x, self.weight, self.bias, self.stride, self.padding, self.dilation, self.groups)
+        if x.device.type == "cpu":
+            x = x.contiguous(memory_format=torch.channels_last)  # oneDNN's native 2D layout: no reorders
+        return F.conv2d(x, self.weight, self.bias, self.stride, self.padding, self.dilation, self.groups)
 
 
 _CONVS = (nn.Conv2d, nn.Conv3d, nn.ConvTranspose3d)
@@ -125,6 +129,7 @@ def _rewrite(module: nn.Module) -> None:
 def optimize_for_inference(net: CFNet) -> CFNet:
     """A rewritten eval-mode copy of ``net`` for fast inference (see the module docstring)."""
     fast = copy.deepcopy(net).eval()
+    fast.batch_siamese = True
     _rewrite(fast)
     for p in fast.parameters():
         p.requires_grad_(False)
