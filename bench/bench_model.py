@@ -39,6 +39,7 @@ def _one(size: str, args: argparse.Namespace) -> dict:
             allow_random_weights=True,
             activation=args.activation,
             num_threads=args.threads,
+            optimize=not args.reference,
         )
     )
     rng = np.random.default_rng(0)
@@ -80,6 +81,10 @@ def main() -> None:
     ap.add_argument("--precision", default="fp32", choices=["fp32", "bf16", "fp16"])
     ap.add_argument("--activation", default="mish", choices=["mish", "relu"])
     ap.add_argument("--max-disparity", type=int, default=256)
+    ap.add_argument(
+        "--reference", action="store_true",
+        help="run the reference op sequence (optimize=False: what the authors' code computes) instead of the fast path",
+    )
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
@@ -106,10 +111,12 @@ def main() -> None:
             args.activation,
             "--max-disparity",
             str(args.max_disparity),
-        ]
+        ] + (["--reference"] if args.reference else [])
         env = {**os.environ, "OMP_NUM_THREADS": str(args.threads)}
         res = subprocess.run(cmd, capture_output=True, text=True, check=True, env=env)
         rows.append(json.loads(res.stdout.strip().splitlines()[-1]))
+    path = "reference op order" if args.reference else "optimised"
+    print(f"{path}, {args.device}, {args.threads} threads, max disparity {args.max_disparity}, {args.activation}")
     extra = " | peak CUDA mem" if args.device.startswith("cuda") else ""
     print(f"| input | batch | median forward | runs (s) | peak RSS{extra} |")
     print("|---|---|---|---|---|" + ("---|" if extra else ""))
