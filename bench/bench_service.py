@@ -21,6 +21,7 @@ import os
 import platform
 import statistics
 import sys
+import threading
 import time
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -160,6 +161,8 @@ def service_runs(args: argparse.Namespace, log_dir: Path) -> dict[str, Any]:
                 t0 = time.perf_counter()
                 list(pool.map(one, range(n)))
                 out[f"c{concurrency}_pairs_per_s"] = n / (time.perf_counter() - t0)
+        if not args.no_grpc:
+            out.update(grpc_runs(server, args, files))
         samples = server.metrics()
         pairs = metric(samples, "cfnet_batch_size_sum")
         out["ipc_per_pair_s"] = metric(samples, "cfnet_batch_ipc_seconds_sum") / max(pairs, 1)
@@ -167,6 +170,74 @@ def service_runs(args: argparse.Namespace, log_dir: Path) -> dict[str, Any]:
     finally:
         server.stop()
     return out
+
+
+def grpc_runs(server: ServiceProcess, args: argparse.Namespace, files: list[dict[str, Any]]) -> dict[str, Any]:
+    """gRPC unary and streaming on the same server: p50/p99 at concurrency 1, throughput at 1, 4, 16."""
+    from service.client import Frame, StereoClient
+
+    frames = [Frame(f["left"][1], f["right"][1], frame_id=str(i)) for i, f in enumerate(files)]
+    out: dict[str, Any] = {}
+    with StereoClient(server.grpc_target) as client:
+
+        def unary(i: int) -> float:
+            t0 = time.perf_counter()
+            assert client.predict(frames[i % len(frames)], timeout=900).ok
+            return time.perf_counter() - t0
+
+        def stream(n: int, offset: int = 0) -> list[float]:
+            """One StreamPredict call in lock-step (next frame after the answer): per-frame latencies."""
+            latencies: list[float] = []
+            sent: list[float] = []
+            ready = threading.Semaphore(1)
+
+            def gen() -> Any:
+                for i in range(n):
+                    ready.acquire()
+                    sent.append(time.perf_counter())
+                    yield frames[(offset + i) % len(frames)]
+
+            for result in client.stream_predict(gen(), timeout=900):
+                assert result.ok, result.error_message
+                latencies.append(time.perf_counter() - sent[len(latencies)])
+                ready.release()
+            return latencies
+
+        unary(0)
+        lat = [unary(i) for i in range(args.requests)]
+        out.update(unary_p50_s=_percentile(lat, 50), unary_p99_s=_percentile(lat, 99), unary_c1=len(lat) / sum(lat))
+        lat = stream(args.requests)
+        out.update(stream_p50_s=_percentile(lat, 50), stream_p99_s=_percentile(lat, 99), stream_c1=len(lat) / sum(lat))
+        for concurrency in (4, 16):
+            n = max(concurrency, args.requests) if concurrency == 4 else concurrency
+            with ThreadPoolExecutor(concurrency) as pool:
+                t0 = time.perf_counter()
+                list(pool.map(unary, range(n)))
+                out[f"unary_c{concurrency}"] = n / (time.perf_counter() - t0)
+            per_stream = max(1, n // concurrency)
+            with ThreadPoolExecutor(concurrency) as pool:
+                t0 = time.perf_counter()
+                list(pool.map(stream, [per_stream] * concurrency, range(concurrency)))
+                out[f"stream_c{concurrency}"] = per_stream * concurrency / (time.perf_counter() - t0)
+    return out
+
+
+def grpc_rows(svc: dict[str, Any], base: dict[str, float]) -> list[tuple[str, str, str]]:
+    """Table rows of :func:`grpc_runs`, in the format of the HTTP rows."""
+    forward, batched = base["forward_s"], base["batched_pairs_per_s"]
+    rows = []
+    for kind, label in (("unary", "gRPC unary"), ("stream", "gRPC stream")):
+        for q in ("p50", "p99"):
+            value = svc[f"{kind}_{q}_s"]
+            over = f"+{100 * (value / forward - 1):.1f}% over forward"
+            rows.append((f"{label} latency {q}, concurrency 1", f"{value:.3f} s", over))
+        rows.append((f"{label} throughput, concurrency 1", f"{svc[f'{kind}_c1']:.3f} pairs/s",
+                     f"{100 * svc[f'{kind}_c1'] * forward:.0f}% of 1/forward"))  # fmt: skip
+        for c in (4, 16):
+            unit = "streams" if kind == "stream" else "concurrency"
+            rows.append((f"{label} throughput, {unit} {c}", f"{svc[f'{kind}_c{c}']:.3f} pairs/s",
+                         f"{100 * svc[f'{kind}_c{c}'] / batched:.0f}% of batched"))  # fmt: skip
+    return rows
 
 
 def main() -> None:
@@ -182,6 +253,7 @@ def main() -> None:
     parser.add_argument("--ipc-height", type=int, default=384)
     parser.add_argument("--ipc-width", type=int, default=1248)
     parser.add_argument("--log-dir", type=Path, default=Path("/tmp"))
+    parser.add_argument("--no-grpc", action="store_true", help="skip the gRPC unary and streaming rows")
     args = parser.parse_args()
 
     t_start = time.perf_counter()
@@ -240,6 +312,8 @@ def main() -> None:
             f"batch of {args.batch}: {1e3 * ipc_batch_s:.1f} ms round trip",
         ),
     ]
+    if not args.no_grpc:
+        rows[-2:-2] = grpc_rows(svc, base)
     width = max(len(r[0]) for r in rows)
     print(f"| {'measure'.ljust(width)} | value | note |")
     print(f"|{'-' * (width + 2)}|---|---|")

@@ -15,6 +15,7 @@ from service.engine import Engine
 from service.http_app import create_app
 from service.metrics import Metrics
 from service.settings import Settings
+from service.worker import DEFAULT_PREDICTOR
 
 logger = logging.getLogger(__name__)
 
@@ -50,8 +51,15 @@ class DrainingServer(uvicorn.Server):
         super().handle_exit(sig, frame)
 
 
-async def serve(settings: Settings) -> int:
-    """Start the workers and the HTTP server; return the process exit code when stopped."""
+async def serve(settings: Settings, *, predictor_module: str = DEFAULT_PREDICTOR) -> int:
+    """Start the workers, the HTTP and the gRPC servers; return the process exit code when stopped.
+
+    ``predictor_module`` names the workers' predictor (tests run a numpy fake).
+    """
+    # Imported here, not at module level: it generates the gRPC stubs from proto/ when they are
+    # missing or stale (a fresh clone), which belongs to the start of the server.
+    from service.grpc_server import create_grpc_server
+
     metrics = Metrics()
     exit_code = 0
     server: DrainingServer | None = None
@@ -63,8 +71,9 @@ async def serve(settings: Settings) -> int:
         if server is not None:
             server.should_exit = True
 
-    engine = Engine(settings, metrics, on_fatal=on_fatal)
+    engine = Engine(settings, metrics, on_fatal=on_fatal, predictor_module=predictor_module)
     app = create_app(engine, metrics, settings)
+    grpc_front, _ = await create_grpc_server(engine, metrics, settings)
     config = uvicorn.Config(
         app,
         host=settings.host,
@@ -75,10 +84,16 @@ async def serve(settings: Settings) -> int:
         timeout_graceful_shutdown=int(settings.shutdown_grace_s),
         server_header=False,
     )
-    server = DrainingServer(config, on_signal=lambda sig: engine.begin_drain())
+    def on_signal(sig: int) -> None:
+        engine.begin_drain()
+        grpc_front.begin_shutdown()
+
+    server = DrainingServer(config, on_signal=on_signal)
     await engine.start()
+    await grpc_front.start()
     try:
         await server.serve()
     finally:
+        await grpc_front.stop()
         await engine.shutdown()
     return exit_code

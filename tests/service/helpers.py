@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import io
 import os
+import re
 import signal
 import socket
 import subprocess
 import sys
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import httpx
@@ -42,19 +43,24 @@ def free_port() -> int:
 class ServiceProcess:
     """``python -m service`` on 127.0.0.1 with a free port, its log in a file."""
 
-    def __init__(self, log_path: Path, **settings: str) -> None:
+    def __init__(self, log_path: Path, *, argv: Sequence[str] = ("-m", "service"), **settings: str) -> None:
         self.port = free_port()
+        self.grpc_port = free_port()
         env = {k: v for k, v in os.environ.items() if not k.startswith("CFNET_")}
         env.update(BASE_ENV)
         env.update({f"CFNET_{k.upper()}": str(v) for k, v in settings.items()})
         env.update(CFNET_HOST="127.0.0.1", CFNET_HTTP_PORT=str(self.port), OMP_WAIT_POLICY="PASSIVE")
+        env.setdefault("CFNET_GRPC_PORT", str(self.grpc_port))
+        #: With grpc_port 0 the server picks a free port, which wait_ready() reads from its log.
+        self._grpc_port_from_log = env["CFNET_GRPC_PORT"] == "0"
         env["PYTHONPATH"] = str(REPO)
         self.log_path = log_path
         self._log = open(log_path, "wb")  # noqa: SIM115 - closed in stop()
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "service"], cwd=REPO, env=env, stdout=self._log, stderr=subprocess.STDOUT
+            [sys.executable, *argv], cwd=REPO, env=env, stdout=self._log, stderr=subprocess.STDOUT
         )
         self.url = f"http://127.0.0.1:{self.port}"
+        self.grpc_target = f"127.0.0.1:{self.grpc_port}"
         self.client = httpx.Client(base_url=self.url, timeout=120.0)
 
     @property
@@ -71,6 +77,11 @@ class ServiceProcess:
                 raise RuntimeError(f"service exited with {self.proc.returncode}:\n{self.log()}")
             try:
                 if self.client.get("/readyz", timeout=2.0).status_code == 200:
+                    if self._grpc_port_from_log:
+                        found = re.search(r"gRPC listening on [^\s:]+:(\d+)", self.log())
+                        assert found, f"no gRPC port in the log:\n{self.log()}"
+                        self.grpc_port = int(found.group(1))
+                        self.grpc_target = f"127.0.0.1:{self.grpc_port}"
                     return
             except httpx.TransportError:
                 pass

@@ -1,0 +1,315 @@
+"""``python -m service.client``: send pairs (files, folders or a ROS 2 bag) to the service.
+
+    python -m service.client left.png right.png --out out/                      # one pair, gRPC stream
+    python -m service.client pairs/ --transport http --http-url http://robot-gw:8080 --out out/
+    python -m service.client left/ right/ --transport grpc-unary --concurrency 4 --out out/
+    python -m service.client --bag run.mcap --left-topic /stereo/left/image_rect \\
+        --right-topic /stereo/right/image_rect --left-info-topic /stereo/left/camera_info \\
+        --right-info-topic /stereo/right/camera_info --output-bag run_depth/
+
+It writes ``NAME_disparity.png`` (KITTI uint16), ``NAME.npz`` and ``NAME_preview.png`` per
+pair under ``--out``, prints one line per frame with its latency and a summary with the
+latency percentiles and the throughput; exit status 1 when a frame failed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import sys
+import time
+from collections import deque
+from collections.abc import AsyncIterator, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from service.client.files import FORMATS, find_pairs, write_outputs
+from service.client.types import Frame, StereoClientError, StereoResult
+
+logger = logging.getLogger("service.client")
+TRANSPORTS = ("http", "grpc-unary", "grpc-stream")
+
+
+@dataclass
+class Item:
+    """One pair to send, with what is needed to write its outputs."""
+
+    name: str
+    frame: Frame
+    bag_pair: Any = None
+
+
+@dataclass
+class Summary:
+    frames: int = 0
+    ok: int = 0
+    errors: int = 0
+    skipped: int = 0
+    latencies_s: list[float] = field(default_factory=list)
+    batch_sizes: list[int] = field(default_factory=list)
+    wall_s: float = 0.0
+
+    def as_dict(self) -> dict[str, Any]:
+        lat = np.asarray(self.latencies_s) if self.latencies_s else np.zeros(1)
+        return {
+            "frames": self.frames,
+            "ok": self.ok,
+            "errors": self.errors,
+            "skipped": self.skipped,
+            "latency_p50_s": float(np.percentile(lat, 50)),
+            "latency_p90_s": float(np.percentile(lat, 90)),
+            "latency_p99_s": float(np.percentile(lat, 99)),
+            "latency_max_s": float(lat.max()),
+            "mean_batch_size": float(np.mean(self.batch_sizes)) if self.batch_sizes else 0.0,
+            "wall_s": self.wall_s,
+            "throughput_fps": self.ok / self.wall_s if self.wall_s > 0 else 0.0,
+        }
+
+
+def _out(line: str) -> None:
+    tqdm.write(line, file=sys.stdout)
+
+
+def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(
+        prog="python -m service.client", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("inputs", nargs="*", type=Path, help="LEFT RIGHT files, LEFT_DIR RIGHT_DIR, or one folder of pairs")
+    p.add_argument("--transport", choices=TRANSPORTS, default="grpc-stream", help="default: %(default)s")
+    p.add_argument("--http-url", default="http://127.0.0.1:8080", help="default: %(default)s")
+    p.add_argument("--grpc-target", default="127.0.0.1:50051", help="host:port, default: %(default)s")
+    p.add_argument("--out", type=Path, help="folder for the per-pair files")
+    p.add_argument("--formats", default=",".join(FORMATS), help="comma-separated subset of kitti,npz,preview")
+    p.add_argument("--focal-px", type=float, help="focal length in px (adds depth, with --baseline-m)")
+    p.add_argument("--baseline-m", type=float, help="baseline in metres")
+    p.add_argument("--max-uncertainty", type=float, help="adds the validity mask")
+    p.add_argument("--timeout-s", type=float, help="per-frame deadline")
+    p.add_argument("--concurrency", type=int, default=1, help="requests in flight (http, grpc-unary)")
+    p.add_argument("--skip-stale", action="store_true", help="grpc-stream: let the server skip stale frames")
+    p.add_argument("--retries", type=int, default=1, help="gRPC attempts of a unary call on UNAVAILABLE")
+    p.add_argument("--bag", type=Path, help="a rosbag2 (SQLite or MCAP) to read the pairs from")
+    p.add_argument("--left-topic", help="left sensor_msgs/Image or CompressedImage topic")
+    p.add_argument("--right-topic", help="right image topic")
+    p.add_argument("--left-info-topic", help="left CameraInfo (focal length)")
+    p.add_argument("--right-info-topic", help="right CameraInfo (baseline from P)")
+    p.add_argument("--max-dt-ms", type=float, default=5.0, help="largest left/right stamp difference of a pair")
+    p.add_argument("--output-bag", type=Path, help="new bag with the DisparityImage and uncertainty topics")
+    p.add_argument("--output-storage", choices=("mcap", "sqlite3"), default="mcap")
+    p.add_argument("--output-topic-prefix", default="/cfnet")
+    p.add_argument("--summary-json", type=Path, help="also write the summary as JSON")
+    p.add_argument("--quiet", action="store_true", help="no per-frame lines, no progress bar")
+    args = p.parse_args(argv)
+    if args.bag is None and not args.inputs:
+        p.error("give input files or folders, or --bag")
+    if args.bag is not None and not (args.left_topic and args.right_topic):
+        p.error("--bag needs --left-topic and --right-topic")
+    if args.output_bag is not None and args.bag is None:
+        p.error("--output-bag needs --bag")
+    args.formats = tuple(f for f in args.formats.split(",") if f)
+    if not set(args.formats) <= set(FORMATS):
+        p.error(f"--formats: choose from {','.join(FORMATS)}")
+    return args
+
+
+def _frame(args: argparse.Namespace, left: Any, right: Any, name: str, focal: Any, baseline: Any) -> Frame:
+    return Frame(
+        left=left,
+        right=right,
+        frame_id=name,
+        focal_px=focal,
+        baseline_m=baseline,
+        max_uncertainty=args.max_uncertainty,
+        timeout_s=args.timeout_s,
+        skip_stale=args.skip_stale,
+    )
+
+
+def _items(args: argparse.Namespace) -> tuple[Iterator[Item], int | None]:
+    if args.bag is not None:
+        from service.client.bag import read_stereo_pairs
+
+        pairs = read_stereo_pairs(
+            args.bag,
+            args.left_topic,
+            args.right_topic,
+            args.left_info_topic,
+            args.right_info_topic,
+            max_dt_s=args.max_dt_ms / 1e3,
+        )
+
+        def from_bag() -> Iterator[Item]:
+            for pair in pairs:
+                focal = args.focal_px if args.focal_px is not None else pair.focal_px
+                baseline = args.baseline_m if args.baseline_m is not None else pair.baseline_m
+                if focal is None or baseline is None:
+                    focal = baseline = None
+                yield Item(pair.name, _frame(args, pair.left, pair.right, pair.name, focal, baseline), pair)
+
+        return from_bag(), None
+    files = find_pairs(list(args.inputs))
+
+    def from_files() -> Iterator[Item]:
+        for pf in files:
+            frame = _frame(args, pf.left.read_bytes(), pf.right.read_bytes(), pf.name, args.focal_px, args.baseline_m)
+            yield Item(pf.name, frame)
+
+    return from_files(), len(files)
+
+
+async def _aitems(items: Iterator[Item]) -> AsyncIterator[Item]:
+    """The items, read in one dedicated thread (file and bag reads never block the loop; a
+    SQLite bag must stay in the thread that opened it)."""
+    done = object()
+    loop = asyncio.get_running_loop()
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="cfnet-client-read") as reader:
+        while True:
+            item = await loop.run_in_executor(reader, next, items, done)
+            if item is done:
+                return
+            assert isinstance(item, Item)
+            yield item
+
+
+async def _unary(args: argparse.Namespace, items: Iterator[Item]) -> AsyncIterator[tuple[Item, StereoResult, float]]:
+    """Unary calls (HTTP or gRPC), ``--concurrency`` in flight, answered in input order."""
+    client: Any
+    if args.transport == "http":
+        from service.client.http_client import AsyncHttpStereoClient
+
+        client = AsyncHttpStereoClient(args.http_url)
+    else:
+        from service.client.grpc_client import AsyncStereoClient
+
+        client = AsyncStereoClient(args.grpc_target, max_attempts=args.retries)
+
+    async def one(item: Item) -> tuple[Item, StereoResult, float]:
+        t0 = time.perf_counter()
+        try:
+            result = await client.predict(item.frame)
+        except StereoClientError as exc:
+            result = StereoResult(
+                item.name, 0, "error", error_code=exc.code, error_reason=exc.reason, error_message=exc.message
+            )
+        return item, result, time.perf_counter() - t0
+
+    window: deque[asyncio.Task[tuple[Item, StereoResult, float]]] = deque()
+    try:
+        async for item in _aitems(items):
+            window.append(asyncio.create_task(one(item)))
+            if len(window) >= max(1, args.concurrency):
+                yield await window.popleft()
+        while window:
+            yield await window.popleft()
+    finally:
+        for task in window:
+            task.cancel()
+        await client.close()
+
+
+async def _stream(args: argparse.Namespace, items: Iterator[Item]) -> AsyncIterator[tuple[Item, StereoResult, float]]:
+    """One StreamPredict call; latency from sending a frame to receiving its answer."""
+    from service.client.grpc_client import AsyncStereoClient
+
+    sent: deque[tuple[Item, float]] = deque()
+
+    async def frames() -> AsyncIterator[Frame]:
+        async for item in _aitems(items):
+            sent.append((item, time.perf_counter()))
+            yield item.frame
+
+    async with AsyncStereoClient(args.grpc_target) as client:
+        async for result in client.stream_predict(frames()):
+            item, t0 = sent.popleft()
+            yield item, result, time.perf_counter() - t0
+
+
+async def run(args: argparse.Namespace) -> Summary:
+    items, total = _items(args)
+    summary = Summary()
+    bag_writer = None
+    loop = asyncio.get_running_loop()
+    bag_thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cfnet-client-bag")  # one thread per SQLite bag
+    if args.output_bag is not None:
+        from service.client.bag import DisparityBagWriter
+
+        max_disparity = await _max_disparity(args)
+        bag_writer = await loop.run_in_executor(
+            bag_thread,
+            DisparityBagWriter,
+            args.output_bag,
+            args.output_topic_prefix,
+            args.output_storage,
+            max_disparity,
+        )
+    progress = tqdm(total=total, unit="pair", disable=args.quiet or (total is not None and total <= 1), file=sys.stderr)
+    source = _stream(args, items) if args.transport == "grpc-stream" else _unary(args, items)
+    started = time.perf_counter()
+    try:
+        async for item, result, latency in source:
+            summary.frames += 1
+            if result.ok:
+                summary.ok += 1
+                summary.latencies_s.append(latency)
+                summary.batch_sizes.append(int(result.metadata.get("batch_size", 0)))
+                if args.out is not None:
+                    await asyncio.to_thread(write_outputs, args.out, item.name, result, item.frame.left, args.formats)
+                if bag_writer is not None:
+                    await loop.run_in_executor(bag_thread, bag_writer.write, item.bag_pair, result)
+                line = f"{item.name}: ok {latency * 1e3:.1f} ms (batch {result.metadata.get('batch_size', '?')})"
+            elif result.status == "skipped":
+                summary.skipped += 1
+                line = f"{item.name}: skipped ({result.skip_reason})"
+            else:
+                summary.errors += 1
+                line = f"{item.name}: error {result.error_code} {result.error_reason}: {result.error_message}"
+            if not args.quiet:
+                _out(line)
+            progress.update(1)
+    finally:
+        summary.wall_s = time.perf_counter() - started
+        progress.close()
+        if bag_writer is not None:
+            await loop.run_in_executor(bag_thread, bag_writer.close)
+        bag_thread.shutdown(wait=True)
+    return summary
+
+
+async def _max_disparity(args: argparse.Namespace) -> float:
+    """The service's max_disparity (DisparityImage.max_disparity)."""
+    if args.transport == "http":
+        from service.client.http_client import AsyncHttpStereoClient
+
+        async with AsyncHttpStereoClient(args.http_url) as http:
+            return float((await http.model_info()).get("max_disparity") or 0)
+    from service.client.grpc_client import AsyncStereoClient
+
+    async with AsyncStereoClient(args.grpc_target) as client:
+        return float((await client.model_info()).get("max_disparity") or 0)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        summary = asyncio.run(run(args))
+    except (ValueError, OSError, StereoClientError) as exc:
+        logger.error("%s", exc)
+        return 2
+    stats = summary.as_dict()
+    _out(
+        f"{stats['frames']} frame(s) over {args.transport}: {stats['ok']} ok, {stats['errors']} error(s), "
+        f"{stats['skipped']} skipped; latency p50 {stats['latency_p50_s'] * 1e3:.1f} ms, "
+        f"p90 {stats['latency_p90_s'] * 1e3:.1f} ms, p99 {stats['latency_p99_s'] * 1e3:.1f} ms; "
+        f"throughput {stats['throughput_fps']:.2f} frames/s over {stats['wall_s']:.2f} s "
+        f"(mean batch {stats['mean_batch_size']:.1f})"
+    )
+    if args.summary_json is not None:
+        args.summary_json.write_text(json.dumps(stats, indent=2))
+    return 1 if summary.errors else 0

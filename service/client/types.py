@@ -1,0 +1,70 @@
+"""What the clients send and get back, independent of the transport."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+#: An input image: an encoded file (PNG, JPEG, PPM/PGM) or uint8 pixels (H, W) or (H, W, C).
+ImageInput = bytes | np.ndarray
+
+
+@dataclass
+class Frame:
+    """One stereo pair and what to compute for it."""
+
+    left: ImageInput
+    right: ImageInput
+    frame_id: str = ""
+    focal_px: float | None = None
+    baseline_m: float | None = None
+    max_uncertainty: float | None = None
+    timeout_s: float | None = None
+    #: StreamPredict only: the server may skip this frame when a newer one arrives while it waits.
+    skip_stale: bool = False
+
+
+@dataclass
+class StereoResult:
+    """The answer for one frame: maps when ``status == "ok"``, else why not."""
+
+    frame_id: str
+    index: int
+    status: str  # "ok", "error" or "skipped"
+    disparity: np.ndarray | None = None
+    uncertainty: np.ndarray | None = None
+    depth: np.ndarray | None = None
+    valid: np.ndarray | None = None
+    metadata: dict[str, Any] = field(default_factory=dict)
+    #: gRPC status name (INVALID_ARGUMENT, ...) or HTTP status, with the machine-readable reason.
+    error_code: str = ""
+    error_reason: str = ""
+    error_message: str = ""
+    retry_after_s: float = 0.0
+    skip_reason: str = ""
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The maps that are set, by name (the npz layout of the HTTP API)."""
+        out = {}
+        for name in ("disparity", "uncertainty", "depth", "valid"):
+            value = getattr(self, name)
+            if value is not None:
+                out[name] = value
+        return out
+
+
+class StereoClientError(Exception):
+    """A call failed as a whole (a gRPC status or an HTTP error status)."""
+
+    def __init__(self, code: str, reason: str, message: str, retry_after_s: float = 0.0) -> None:
+        super().__init__(f"{code} ({reason}): {message}" if reason else f"{code}: {message}")
+        self.code = code
+        self.reason = reason
+        self.message = message
+        self.retry_after_s = retry_after_s

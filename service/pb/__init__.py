@@ -1,0 +1,1 @@
+"""Generated gRPC stubs of ``proto/`` (not committed): ``python -m service.proto_gen`` builds them."""
