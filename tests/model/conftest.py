@@ -24,9 +24,10 @@ def manifest(shared_dir: Path) -> list[dict]:
     return json.loads((shared_dir / "state_dict_manifest.json").read_text())["keys"]
 
 
-@pytest.fixture(scope="session", autouse=True)
+@pytest.fixture(autouse=True)
 def _threads() -> None:
-    # Two intra-op threads, as the fixture and the benchmarks use; see ARCHITECTURE.md §16.11.
+    # Two intra-op threads, as the fixture and the benchmarks use; see ARCHITECTURE.md §16.11. Set
+    # before every test: other tests build predictors with num_threads=1, which is process-global.
     torch.set_num_threads(int(os.environ.get("CFNET_TEST_THREADS", "2")))
 
 
