@@ -132,28 +132,34 @@ def _method(name: str) -> str:
     return f"/{SERVICE_NAME}/{name}"
 
 
+def _bind(c: Any) -> tuple[Any, Any, Any, Any]:
+    """The four RPCs of ``cfnet.v1.StereoDepthService`` on a sync or asyncio channel (same API)."""
+    return (
+        c.unary_unary(
+            _method("Predict"), request_serializer=pb.PredictRequest.SerializeToString,
+            response_deserializer=pb.PredictResponse.FromString,
+        ),
+        c.stream_unary(
+            _method("PredictSequence"), request_serializer=pb.PredictSequenceRequest.SerializeToString,
+            response_deserializer=pb.PredictSequenceResponse.FromString,
+        ),
+        c.stream_stream(
+            _method("StreamPredict"), request_serializer=pb.StreamPredictRequest.SerializeToString,
+            response_deserializer=pb.StreamPredictResponse.FromString,
+        ),
+        c.unary_unary(
+            _method("GetModelInfo"), request_serializer=pb.GetModelInfoRequest.SerializeToString,
+            response_deserializer=pb.GetModelInfoResponse.FromString,
+        ),
+    )  # fmt: skip
+
+
 class AsyncStereoClient:
     """asyncio client over one long-lived channel; use ``async with`` or :meth:`close`."""
 
     def __init__(self, target: str, *, max_attempts: int = 1, **options: Any) -> None:
         self.channel = grpc.aio.insecure_channel(target, options=channel_options(max_attempts=max_attempts, **options))
-        c = self.channel
-        self._predict = c.unary_unary(
-            _method("Predict"), request_serializer=pb.PredictRequest.SerializeToString,
-            response_deserializer=pb.PredictResponse.FromString,
-        )  # fmt: skip
-        self._sequence = c.stream_unary(
-            _method("PredictSequence"), request_serializer=pb.PredictSequenceRequest.SerializeToString,
-            response_deserializer=pb.PredictSequenceResponse.FromString,
-        )  # fmt: skip
-        self._stream = c.stream_stream(
-            _method("StreamPredict"), request_serializer=pb.StreamPredictRequest.SerializeToString,
-            response_deserializer=pb.StreamPredictResponse.FromString,
-        )  # fmt: skip
-        self._model = c.unary_unary(
-            _method("GetModelInfo"), request_serializer=pb.GetModelInfoRequest.SerializeToString,
-            response_deserializer=pb.GetModelInfoResponse.FromString,
-        )  # fmt: skip
+        self._predict, self._sequence, self._stream, self._model = _bind(self.channel)
 
     async def __aenter__(self) -> AsyncStereoClient:
         return self
@@ -224,23 +230,7 @@ class StereoClient:
 
     def __init__(self, target: str, *, max_attempts: int = 1, **options: Any) -> None:
         self.channel = grpc.insecure_channel(target, options=channel_options(max_attempts=max_attempts, **options))
-        c = self.channel
-        self._predict = c.unary_unary(
-            _method("Predict"), request_serializer=pb.PredictRequest.SerializeToString,
-            response_deserializer=pb.PredictResponse.FromString,
-        )  # fmt: skip
-        self._sequence = c.stream_unary(
-            _method("PredictSequence"), request_serializer=pb.PredictSequenceRequest.SerializeToString,
-            response_deserializer=pb.PredictSequenceResponse.FromString,
-        )  # fmt: skip
-        self._stream = c.stream_stream(
-            _method("StreamPredict"), request_serializer=pb.StreamPredictRequest.SerializeToString,
-            response_deserializer=pb.StreamPredictResponse.FromString,
-        )  # fmt: skip
-        self._model = c.unary_unary(
-            _method("GetModelInfo"), request_serializer=pb.GetModelInfoRequest.SerializeToString,
-            response_deserializer=pb.GetModelInfoResponse.FromString,
-        )  # fmt: skip
+        self._predict, self._sequence, self._stream, self._model = _bind(self.channel)
 
     def __enter__(self) -> StereoClient:
         return self
