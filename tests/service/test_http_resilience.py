@@ -55,7 +55,8 @@ def test_overload_gets_429_with_retry_after(server: ServiceProcess) -> None:
 def test_expired_deadline_gets_504(server: ServiceProcess) -> None:
     before = server.metrics()
     with ThreadPoolExecutor(2) as pool:
-        busy = pool.submit(post, server.client, random_pair(64, 64, seed=1))
+        # Big enough to keep the worker busy for seconds however fast the forward pass gets.
+        busy = pool.submit(post, server.client, random_pair(256, 512, seed=1))
         time.sleep(0.3)  # the first request is in the worker now
         late = post(server.client, random_pair(64, 64, seed=2), timeout_s=0.3)
         assert late.status_code == 504, late.text
@@ -69,8 +70,8 @@ def test_expired_deadline_gets_504(server: ServiceProcess) -> None:
 def test_killed_worker_fails_fast_then_the_service_recovers(server: ServiceProcess) -> None:
     (old_pid,) = server.worker_pids()
     with ThreadPoolExecutor(1) as pool:
-        job = pool.submit(post, server.client, random_pair(128, 256, seed=4))
-        time.sleep(0.5)  # in the worker (a 128x256 forward takes seconds here)
+        job = pool.submit(post, server.client, random_pair(256, 512, seed=4))
+        time.sleep(0.5)  # in the worker (a 256x512 forward takes seconds here)
         killed = time.monotonic()
         os.kill(old_pid, signal.SIGKILL)
         r = job.result(timeout=30)
@@ -97,7 +98,8 @@ def test_sigterm_under_load_finishes_every_accepted_request(tmp_path_factory: py
         proc.wait_ready()
         n = 5
         with ThreadPoolExecutor(n) as pool:
-            jobs = [pool.submit(post, proc.client, random_pair(64, 128, seed=40 + i)) for i in range(n)]
+            # Seconds of work each, so that all n are still in flight when SIGTERM arrives.
+            jobs = [pool.submit(post, proc.client, random_pair(192, 384, seed=40 + i)) for i in range(n)]
             end = time.monotonic() + 30
             while metric(proc.metrics(), "cfnet_requests_in_flight") < n:
                 assert time.monotonic() < end, "requests were not accepted"
