@@ -438,7 +438,7 @@ class Engine:
                 "max_wait_ms": s.max_wait_ms,
                 "queue_size": s.queue_size,
                 "batches_per_worker": s.batches_per_worker,
-                "bucketing": "exact image size (equal sizes have equal padded shapes)",
+                "bucketing": "padded shape (each side rounded up to a multiple of 32)",
             },
             "limits": {
                 "min_side_px": 64,
