@@ -220,6 +220,21 @@ class CFNet(nn.Module):
             return {k: v[:b] for k, v in both.items()}, {k: v[b:] for k, v in both.items()}
         return self.feature_extraction(left), self.feature_extraction(right)
 
+    def _stages(
+        self, left: torch.Tensor, right: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, _Cascade, _Cascade]:
+        """Features, the fused 1/8 stage and both cascades, shared by both contracts.
+
+        Returns (cost0_4, out1_4, d̂_s4, σ_s4, s3, s2); each stage's range comes from the previous
+        stage's detached disparity and its standard deviation.
+        """
+        H, W = int(left.shape[2]), int(left.shape[3])
+        fl, fr = self._features(left, right)
+        cost0_4, out1_4, _, d4, s4 = self._stage_s4(fl, fr)
+        st3 = self._cascade(d4.detach(), s4, self.gamma_s3, self.beta_s3, fl, fr, 2, (H // 4, W // 4))
+        st2 = self._cascade(st3.disparity.detach(), st3.std, self.gamma_s2, self.beta_s2, fl, fr, 1, (H // 2, W // 2))
+        return cost0_4, out1_4, d4, s4, st3, st2
+
     # ------------------------------------------------------------------ contracts
 
     def infer(self, left: torch.Tensor, right: torch.Tensor) -> CFNetOutput:
@@ -229,11 +244,7 @@ class CFNet(nn.Module):
         reference's eval branch). Call under ``torch.inference_mode()`` with the module in eval mode.
         """
         H, W = int(left.shape[2]), int(left.shape[3])
-        fl, fr = self._features(left, right)
-        _, _, _, d4, s4 = self._stage_s4(fl, fr)
-        d4c, s4c = d4.detach(), s4
-        st3 = self._cascade(d4c, s4c, self.gamma_s3, self.beta_s3, fl, fr, 2, (H // 4, W // 4))
-        st2 = self._cascade(st3.disparity.detach(), st3.std, self.gamma_s2, self.beta_s2, fl, fr, 1, (H // 2, W // 2))
+        _, _, d4, s4, st3, st2 = self._stages(left, right)
         full = (H, W)
         return CFNetOutput(
             disparity=_to_full(st2.disparity, 2, full),
@@ -251,10 +262,7 @@ class CFNet(nn.Module):
         """
         H, W = int(left.shape[2]), int(left.shape[3])
         D = self.config.max_disparity
-        fl, fr = self._features(left, right)
-        cost0_4, out1_4, _, d4, s4 = self._stage_s4(fl, fr)
-        st3 = self._cascade(d4.detach(), s4, self.gamma_s3, self.beta_s3, fl, fr, 2, (H // 4, W // 4))
-        st2 = self._cascade(st3.disparity.detach(), st3.std, self.gamma_s2, self.beta_s2, fl, fr, 1, (H // 2, W // 2))
+        cost0_4, out1_4, d4, _, st3, st2 = self._stages(left, right)
 
         def dense(head: nn.Module, x: torch.Tensor) -> torch.Tensor:
             # Coarse 1/8 logits resized trilinearly to the full D×H×W, then a dense soft-argmin.

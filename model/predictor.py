@@ -159,14 +159,18 @@ class Predictor:
         dtype = torch.bfloat16 if self.config.precision == "bf16" else torch.float16
         return torch.autocast(device_type="cuda", dtype=dtype)
 
-    def run_tensors(self, left: torch.Tensor, right: torch.Tensor) -> CFNetOutput:
-        """Normalised B×3×H×W tensors of any size → CFNetOutput cropped back to H×W (float32)."""
+    def _forward(self, left: torch.Tensor, right: torch.Tensor) -> list[torch.Tensor]:
+        """Padded normalised B×3×H×W tensors → the six float32 maps on the CPU, uncropped."""
         with torch.inference_mode():
-            lp, pad = pad_top_right(left.to(self.device))
-            rp, _ = pad_top_right(right.to(self.device))
             with self._autocast():
-                out = self.model.infer(lp, rp)
-            return CFNetOutput(*(crop_top_right(t.float(), pad) for t in _fields(out)))
+                out = self.model.infer(left.to(self.device), right.to(self.device))
+            return [t.float().cpu() for t in _fields(out)]
+
+    def run_tensors(self, left: torch.Tensor, right: torch.Tensor) -> CFNetOutput:
+        """Normalised B×3×H×W tensors of any size → CFNetOutput cropped back to H×W (float32, CPU)."""
+        lp, pad = pad_top_right(left)
+        rp, _ = pad_top_right(right)
+        return CFNetOutput(*(crop_top_right(t, pad) for t in self._forward(lp, rp)))
 
     def predict(self, left: np.ndarray, right: np.ndarray) -> Prediction:
         """One pair (H×W×3 / H×W uint8) or a batch (B×H×W×3 / B×H×W) → :class:`Prediction`.
@@ -178,7 +182,7 @@ class Predictor:
         if lb.shape[:3] != rb.shape[:3]:
             raise InputError(f"left {lb.shape[1:3]} and right {rb.shape[1:3]} differ in size or batch")
         out = self.run_tensors(to_normalized_tensor(lb), to_normalized_tensor(rb))
-        arrays = [t.cpu().numpy().astype(np.float32, copy=False) for t in _fields(out)]
+        arrays = [t.numpy().astype(np.float32, copy=False) for t in _fields(out)]
         if single:
             arrays = [a[0] for a in arrays]
         return Prediction(*arrays)
@@ -208,11 +212,7 @@ class Predictor:
             pads.extend([pad] * la.shape[0])
             lt.append(la)
             rt.append(ra)
-        with torch.inference_mode():
-            lp, rp = torch.cat(lt).to(self.device), torch.cat(rt).to(self.device)
-            with self._autocast():
-                out = self.model.infer(lp, rp)
-            maps = [t.float().cpu() for t in _fields(out)]
+        maps = self._forward(torch.cat(lt), torch.cat(rt))
         return [
             Prediction(*[crop_top_right(m[i], pad).numpy().astype(np.float32, copy=False) for m in maps])
             for i, pad in enumerate(pads)

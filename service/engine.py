@@ -17,7 +17,7 @@ import time
 from collections.abc import Callable
 from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -70,6 +70,33 @@ class EngineResult:
     random_weights: bool
     device: str
     worker_index: int
+
+
+class InferenceEngine(Protocol):
+    """What a front-end needs of the engine (the real :class:`Engine` or a test fake)."""
+
+    @property
+    def ready(self) -> bool: ...
+
+    @property
+    def draining(self) -> bool: ...
+
+    async def infer(
+        self,
+        left: np.ndarray,
+        right: np.ndarray,
+        options: InferenceOptions,
+        deadline: float,
+        request_id: str = "",
+    ) -> EngineResult: ...
+
+    def model_info(self) -> dict[str, Any]: ...
+
+
+class ListenableEngine(InferenceEngine, Protocol):
+    """An engine that also reports worker-state changes (gRPC health follows them)."""
+
+    def add_listener(self, callback: Callable[[], None]) -> None: ...
 
 
 def _postprocess(

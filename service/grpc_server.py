@@ -23,22 +23,19 @@ import contextlib
 import itertools
 import logging
 import math
-import re
 import time
-import uuid
 from collections import deque
 from collections.abc import AsyncIterator, Awaitable, Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any, NoReturn, Protocol
+from typing import Any, NoReturn
 
 import grpc
-import numpy as np
 from google.protobuf.message import DecodeError
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
-from service.engine import RANDOM_WEIGHTS_WARNING, EngineResult
+from service.engine import RANDOM_WEIGHTS_WARNING, EngineResult, ListenableEngine
 from service.errors import (
     DeadlineExceededError,
     DrainingError,
@@ -49,7 +46,7 @@ from service.errors import (
 )
 from service.grpc_messages import decode_frame_images, map_message, mask_message
 from service.metrics import Metrics
-from service.options import InferenceOptions, resolve_deadline
+from service.options import InferenceOptions, resolve_deadline, resolve_request_id
 from service.settings import Settings
 from service.stubs import SERVICE_NAME, pb
 
@@ -57,32 +54,8 @@ logger = logging.getLogger(__name__)
 access_logger = logging.getLogger("service.access")
 
 TRANSPORT = "grpc"
-_REQUEST_ID_RE = re.compile(r"^[A-Za-z0-9._:\-]{1,128}$")
 #: Room kept in a PredictSequence response for its framing beyond the results' own sizes.
 _RESPONSE_SLACK_BYTES = 4096
-
-
-class InferenceEngine(Protocol):
-    """What the gRPC front-end needs of the engine (the real one or a test fake)."""
-
-    @property
-    def ready(self) -> bool: ...
-
-    @property
-    def draining(self) -> bool: ...
-
-    def add_listener(self, callback: Callable[[], None]) -> None: ...
-
-    async def infer(
-        self,
-        left: np.ndarray,
-        right: np.ndarray,
-        options: InferenceOptions,
-        deadline: float,
-        request_id: str = "",
-    ) -> EngineResult: ...
-
-    def model_info(self) -> dict[str, Any]: ...
 
 
 def status_code(error: ServiceError) -> grpc.StatusCode:
@@ -137,7 +110,7 @@ class GrpcFrontEnd:
     Build it with :func:`create_grpc_server` inside the running event loop.
     """
 
-    def __init__(self, engine: InferenceEngine, metrics: Metrics, settings: Settings) -> None:
+    def __init__(self, engine: ListenableEngine, metrics: Metrics, settings: Settings) -> None:
         self.engine = engine
         self.metrics = metrics
         self.settings = settings
@@ -256,7 +229,7 @@ class GrpcFrontEnd:
         for key, value in context.invocation_metadata() or ():
             if key == "x-request-id" and isinstance(value, str):
                 given = value
-        request_id = given if _REQUEST_ID_RE.match(given) else uuid.uuid4().hex
+        request_id = resolve_request_id(given)
         remaining = context.time_remaining()
         deadline = None if remaining is None else started + max(0.0, float(remaining))
         return _Call(method=method, request_id=request_id, started=started, deadline=deadline)
@@ -738,7 +711,9 @@ def model_info_message(info: dict[str, Any], settings: Settings) -> Any:
     )
 
 
-async def create_grpc_server(engine: InferenceEngine, metrics: Metrics, settings: Settings) -> tuple[GrpcFrontEnd, int]:
+async def create_grpc_server(
+    engine: ListenableEngine, metrics: Metrics, settings: Settings
+) -> tuple[GrpcFrontEnd, int]:
     """The gRPC front-end bound to ``settings.host:grpc_port`` (0: a free port) and its port.
 
     Call it inside the running event loop; then ``await front.start()``.

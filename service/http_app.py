@@ -12,14 +12,12 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
-import re
 import time
-import uuid
 from collections.abc import AsyncIterator, Coroutine
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
-from typing import Annotated, Any, Literal, Protocol
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from fastapi import FastAPI, File, Form, Request, UploadFile
@@ -31,10 +29,10 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service import codecs
-from service.engine import RANDOM_WEIGHTS_WARNING, EngineResult
+from service.engine import RANDOM_WEIGHTS_WARNING, EngineResult, InferenceEngine
 from service.errors import ALL_ERRORS, OverloadedError, PayloadTooLargeError, ServiceError
 from service.metrics import METRICS_CONTENT_TYPE, Metrics
-from service.options import InferenceOptions, resolve_deadline
+from service.options import InferenceOptions, resolve_deadline, resolve_request_id
 from service.settings import Settings
 
 logger = logging.getLogger(__name__)
@@ -47,29 +45,7 @@ MEDIA_TYPES: dict[str, str] = {
     "png": "image/png",
     "preview": "image/png",
 }
-_REQUEST_ID_RE = re.compile(r"^[A-Za-z0-9._:\-]{1,128}$")
 _STATE_KEY = "cfnet"
-
-
-class InferenceEngine(Protocol):
-    """What the HTTP app needs of the engine (the real :class:`service.engine.Engine` or a fake)."""
-
-    @property
-    def ready(self) -> bool: ...
-
-    @property
-    def draining(self) -> bool: ...
-
-    async def infer(
-        self,
-        left: np.ndarray,
-        right: np.ndarray,
-        options: InferenceOptions,
-        deadline: float,
-        request_id: str = "",
-    ) -> EngineResult: ...
-
-    def model_info(self) -> dict[str, Any]: ...
 
 
 # ----------------------------------------------------------------------------- schemas
@@ -212,7 +188,7 @@ class EdgeMiddleware:
         started = time.monotonic()
         headers = Headers(scope=scope)
         given = headers.get("x-request-id", "")
-        request_id = given if _REQUEST_ID_RE.match(given) else uuid.uuid4().hex
+        request_id = resolve_request_id(given)
         state = RequestState(request_id=request_id, started=started)
         scope[_STATE_KEY] = state
         status = 500

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import math
+import re
 import time
+import uuid
 from dataclasses import dataclass
 
 import numpy as np
@@ -89,3 +91,11 @@ def depth_from_disparity(
     if valid is not None:
         depth[~valid] = 0.0
     return depth
+
+
+_REQUEST_ID_RE = re.compile(r"^[A-Za-z0-9._:\-]{1,128}$")
+
+
+def resolve_request_id(given: str | None) -> str:
+    """The client's request id when it is a plain token (≤ 128 of ``A-Za-z0-9._:-``), else a new one."""
+    return given if given and _REQUEST_ID_RE.match(given) else uuid.uuid4().hex
