@@ -25,7 +25,8 @@ What a run does:
   by :func:`model.checkpoint.save_checkpoint`, with our trainer state (step, RNG states, scaler,
   activation, config) in an extra ``trainer`` entry, every ``checkpoint_minutes``, at the end and on
   SIGTERM/SIGINT;
-* CPU or CUDA from ``device`` (autocast bf16/fp16 on CUDA), ``num_threads`` intra-op threads.
+* CPU or CUDA from ``device`` (autocast bf16/fp16 on CUDA, bf16 on CPUs), ``num_threads`` intra-op
+  threads; an optional real-image ``monitor`` set scored and logged now and then.
 """
 
 from __future__ import annotations
@@ -60,6 +61,7 @@ from model.data.augment import AugmentConfig
 from model.data.datasets import StereoDataset, TrainStream, build_dataset, collate_samples
 from model.losses import REFERENCE_WEIGHTS, cfnet_loss_terms
 from model.metrics import ErrorCounts, error_counts
+from model.precision import cpu_bf16_native, cpu_isa_summary
 from model.preprocess import pad_top_right, to_normalized_tensor
 
 __all__ = [
@@ -99,7 +101,12 @@ class TrainConfig:
         max_steps / epochs: run length; give one (epochs converts with len(train) / batch_size).
         init_from: checkpoint whose weights (only) start the run (the paper's stage 2/3, or stage 1b).
         seed: seeds the weights and the data stream (the reference uses torch.manual_seed(1)).
-        device: "cpu", "cuda" or "cuda:N". precision: autocast dtype on CUDA (fp32 on CPU).
+        device: "cpu", "cuda" or "cuda:N". precision: autocast dtype: bf16 or fp16 on CUDA, bf16 on
+            a CPU (worth it only with AMX or AVX-512-BF16: the trainer warns otherwise); the loss,
+            the gradients' master weights and Adam stay fp32.
+        monitor: an extra dataset spec scored every ``monitor_every`` steps and only logged (e.g. the
+            real motorcycle pair: a look at transfer to real images, never trained on and never used
+            to pick a checkpoint). None: no monitor.
         num_threads: torch intra-op threads of the trainer process; num_workers: DataLoader workers.
         prefetch_factor: batches each worker prepares ahead.
         log_every, val_every: in steps. val_max_pairs: at most this many validation pairs.
@@ -130,6 +137,8 @@ class TrainConfig:
     log_every: int = 10
     val_every: int = 200
     val_max_pairs: int = 8
+    monitor: dict[str, Any] | None = None
+    monitor_every: int = 1000
     checkpoint_minutes: float = 15.0
     checkpoint_every: int | None = None
     keep_checkpoints: int = 2
@@ -250,8 +259,13 @@ def _set_rng_state(state: dict[str, Any], device: torch.device) -> None:
 
 
 def _autocast_dtype(device: torch.device, precision: Precision) -> torch.dtype | None:
-    if device.type != "cuda" or precision == "fp32":
+    """The autocast dtype of a run: bf16/fp16 on CUDA, bf16 on a CPU (fp16 autocast is CUDA-only here)."""
+    if precision == "fp32":
         return None
+    if device.type == "cpu":
+        if precision != "bf16":
+            raise ValueError("precision fp16 needs CUDA; on a CPU use bf16 (native with AMX / AVX-512-BF16) or fp32")
+        return torch.bfloat16
     return torch.bfloat16 if precision == "bf16" else torch.float16
 
 
@@ -287,6 +301,14 @@ def validate(
     return {"epe": m["epe"], "bad3": m["bad3"], "d1": m["d1"], "pixels": float(total.n)}
 
 
+def _data_worker_init(worker_id: int) -> None:
+    """One thread per data worker: OpenCV's own pool would compete with the trainer's threads."""
+    import cv2
+
+    cv2.setNumThreads(1)
+    torch.set_num_threads(1)
+
+
 # ----------------------------------------------------------------------------- trainer
 
 
@@ -304,6 +326,13 @@ class Trainer:
 
         self.train_set = build_dataset(cfg.train)
         self.val_set = build_dataset(cfg.val) if cfg.val else None
+        self.monitor_set = build_dataset(cfg.monitor) if cfg.monitor else None
+        self.autocast_dtype = _autocast_dtype(self.device, cfg.precision)
+        if self.device.type == "cpu" and self.autocast_dtype is not None and not cpu_bf16_native():
+            logger.warning(
+                "precision bf16 on a CPU without AMX or AVX-512-BF16 (%s): emulated, slower than fp32",
+                cpu_isa_summary(),
+            )
         n = len(self.train_set)
         self.samples_per_epoch = n
         if cfg.max_steps is not None:
@@ -392,6 +421,7 @@ class Trainer:
             persistent_workers=False,
             pin_memory=self.device.type == "cuda",
             drop_last=True,
+            worker_init_fn=_data_worker_init,
         )
         return iter(loader)
 
@@ -415,7 +445,7 @@ class Trainer:
         left = to_normalized_tensor(batch["left"], self.device)  # B×3×H×W
         right = to_normalized_tensor(batch["right"], self.device)
         gt = batch["disparity"].to(self.device, non_blocking=True)  # B×H×W px
-        dtype = _autocast_dtype(self.device, self.cfg.precision)
+        dtype = self.autocast_dtype
         self.optimizer.zero_grad(set_to_none=True)
         with torch.autocast(device_type=self.device.type, dtype=dtype, enabled=dtype is not None):
             outs = self.net.forward_train(left, right)  # type: ignore[operator]
@@ -557,6 +587,16 @@ class Trainer:
                         val["d1"],
                     )
                     last.update({f"val_{k}": v for k, v in val.items()})
+                if self.monitor_set is not None and (self.step % cfg.monitor_every == 0 or self.step == end):
+                    mon = validate(self.net, self.monitor_set, self.device, len(self.monitor_set), cfg.max_disparity)
+                    self._log({"step": self.step, "monitor": mon, "monitor_set": self.monitor_set.name})
+                    logger.info(
+                        "step %d monitor %s: EPE %.3f px, bad3 %.2f %%",
+                        self.step,
+                        self.monitor_set.name,
+                        mon["epe"],
+                        mon["bad3"],
+                    )
                 due_time = time.monotonic() - self._last_ckpt_time >= cfg.checkpoint_minutes * 60
                 due_step = cfg.checkpoint_every is not None and self.step % cfg.checkpoint_every == 0
                 if due_time or due_step:
@@ -633,6 +673,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--resume", help="'auto' (latest checkpoint of the run) or a checkpoint path")
     p.add_argument("overrides", nargs="*", help="key=value config overrides (dotted keys, YAML values)")
     a = p.parse_args(args_in)
+    if os.environ.get("OMP_WAIT_POLICY", "").upper() != "PASSIVE":
+        # measured on 2 cores with one data worker: 15 s a step with spinning OpenMP threads, 2.2 s without
+        logger.warning("OMP_WAIT_POLICY is not PASSIVE: spinning OpenMP threads starve the data workers")
     cfg = load_config(a.config, a.overrides)
     trainer = Trainer(cfg, resume=a.resume)
     logger.info(

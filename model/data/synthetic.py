@@ -8,16 +8,24 @@ A scene is a stack of planar layers seen by a rectified stereo pair:
   slanted plane at its own depth, occluding what lies behind.
 
 Each layer carries a texture painted in left-image coordinates: 1/f^a noise (natural images have
-roughly a 1/f amplitude spectrum), sometimes thresholded into blotches; some layers are nearly
+roughly a 1/f amplitude spectrum), sometimes thresholded into blotches, or (``photo_prob``) a crop of
+a natural photograph (:mod:`model.data.photos`, FlyingThings style); some layers are nearly
 textureless, some repetitive (stripes, checkers), to include the hard cases of stereo matching.
 
-Rendering. A layer's disparity is d(x, y) = a + b·x + c·y in left pixels. Its warp into the right
-view, x_r = x - d(x, y) = (1 - b)·x - a - c·y, is affine along each row, so the forward warp of every
-layer is evaluated through its exact inverse x = (x_r + a + c·y) / (1 - b): no holes and no splatting.
-Both views are composited with a z-buffer on disparity (larger = closer), so occlusions are exact and
-the left view's disparity is exact at every pixel. Left pixels whose surface point is hidden in the
-right view (or falls outside it) are flagged in ``occlusion``. Photometric differences between the
-views (gain, gamma, noise, per camera) are applied last and can be switched off.
+Rendering. A layer's disparity is d(x, y) = a + b·x + c·y + e·x² + f·y² + g·x·y in left pixels:
+a slanted plane, or (``curved_prob``) a gently curved surface. Along a row y it is a quadratic
+d = α + β·x + e·x² with α = a + c·y + f·y², β = b + g·y, so the warp into the right view,
+x_r = x - d(x, y), is inverted in closed form on the branch where it is monotone (1 - ∂d/∂x > 0):
+
+    x = 2·(α + x_r) / ((1 - β) + sqrt((1 - β)² - 4·e·(α + x_r)))
+
+which is (x_r + α)/(1 - β) for a plane. Every layer's right view is therefore evaluated through its
+exact inverse: no holes and no splatting. Curvatures are bounded so that |∂d/∂x| < 1/2 wherever a
+layer exists. Both views are composited with a z-buffer on disparity (larger = closer), so
+occlusions are exact and the left view's disparity is exact at every pixel. Left pixels whose
+surface point is hidden in the right view (or falls outside it) are flagged in ``occlusion``.
+Photometric differences between the views (gain, gamma, noise, a smooth illumination field, blur,
+JPEG compression, per camera) are applied last and can be switched off.
 """
 
 from __future__ import annotations
@@ -43,7 +51,14 @@ class SyntheticConfig:
             periodic texture instead of 1/f noise.
         photometric: apply gain, gamma and noise per view (False renders both views with the same
             exact radiometry, for testing geometry).
-        blur_prob: probability of a slight Gaussian blur (same for both views; only if photometric).
+        blur_prob: probability of a slight Gaussian blur (only if photometric).
+        photo_prob: probability that a layer's texture is cut from a natural photograph (otherwise
+            procedural: textureless / periodic / 1/f noise as above).
+        curved_prob: probability that a layer is a curved (quadratic) surface instead of a plane.
+        view_light: amplitude of a smooth illumination field (gradient and vignetting) drawn
+            independently for each view (0: none; only if photometric).
+        blur_asym: relative difference of the two views' blur (σ_right = σ·U(1 - s, 1 + s)).
+        jpeg_prob: probability, per view, of JPEG compression at quality 55-95 (only if photometric).
     """
 
     height: int = 128
@@ -56,6 +71,11 @@ class SyntheticConfig:
     repetitive_prob: float = 0.12
     photometric: bool = True
     blur_prob: float = 0.3
+    photo_prob: float = 0.0
+    curved_prob: float = 0.0
+    view_light: float = 0.0
+    blur_asym: float = 0.0
+    jpeg_prob: float = 0.0
 
     def __post_init__(self) -> None:
         if self.height < 8 or self.width < 8:
@@ -66,6 +86,11 @@ class SyntheticConfig:
             )
         if not 0 <= self.min_objects <= self.max_objects:
             raise ValueError(f"bad object count range [{self.min_objects}, {self.max_objects}]")
+        for name in ("textureless_prob", "repetitive_prob", "blur_prob", "photo_prob", "curved_prob", "jpeg_prob"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be a probability in [0, 1], got {getattr(self, name)}")
+        if not 0.0 <= self.view_light < 1.0 or not 0.0 <= self.blur_asym < 1.0:
+            raise ValueError(f"view_light and blur_asym must lie in [0, 1), got {self.view_light}, {self.blur_asym}")
 
 
 @dataclass
@@ -150,14 +175,43 @@ class _Blob:
 @dataclass
 class _Layer:
     shape: _Shape
-    a: float  # disparity plane d = a + b*x + c*y (left pixels)
+    a: float  # disparity d = a + b*x + c*y + e*x^2 + f*y^2 + g*x*y (left pixels)
     b: float
     c: float
     texture: np.ndarray  # float32 (H, Wc, 3) in [0, 1], indexed by left coordinates
     textured: bool
+    e: float = 0.0
+    f: float = 0.0
+    g: float = 0.0
+
+    @property
+    def curved(self) -> bool:
+        return self.e != 0.0 or self.f != 0.0 or self.g != 0.0
 
     def disparity(self, x: np.ndarray | float, y: np.ndarray | float) -> np.ndarray:
-        return np.asarray(self.a + self.b * x + self.c * y)
+        d = self.a + self.b * x + self.c * y
+        if self.curved:
+            d = d + self.e * x * x + self.f * y * y + self.g * x * y
+        return np.asarray(d)
+
+    def slope_x(self, x: np.ndarray | float, y: np.ndarray | float) -> np.ndarray:
+        """∂d/∂x, which must stay below 1 for the right view to be a function of x (and is kept < 1/2)."""
+        return np.asarray(self.b + 2.0 * self.e * x + self.g * y)
+
+    def left_x(self, xr: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The left x whose surface point lands on right pixel ``xr`` in row ``y``, and where one exists.
+
+        Solves x - d(x, y) = xr exactly (see the module docstring) on the monotone branch.
+        """
+        if not self.curved:
+            return (xr + self.a + self.c * y) / (1.0 - self.b), np.ones(np.shape(xr), dtype=bool)
+        alpha = self.a + self.c * y + self.f * y * y
+        one_minus_beta = 1.0 - (self.b + self.g * y)
+        rhs = alpha + xr
+        disc = one_minus_beta * one_minus_beta - 4.0 * self.e * rhs
+        ok = (disc >= 0.0) & (one_minus_beta > 0.0)
+        root = np.sqrt(np.maximum(disc, 0.0))
+        return 2.0 * rhs / np.where(ok, one_minus_beta + root, 1.0), ok
 
 
 # ----------------------------------------------------------------------------- textures
@@ -180,6 +234,13 @@ def _pink_noise(rng: np.random.Generator, h: int, w: int, exponent: float, aniso
 
 def _make_texture(rng: np.random.Generator, h: int, w: int, cfg: SyntheticConfig) -> tuple[np.ndarray, bool]:
     """A layer texture, float32 (h, w, 3) in [0, 1], and whether it is textured."""
+    if cfg.photo_prob > 0 and rng.uniform() < cfg.photo_prob:
+        from model.data.photos import photo_texture
+
+        yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+        gx, gy = rng.uniform(-0.3, 0.3, size=2)
+        shade = 1.0 + gx * (xx / w - 0.5) + gy * (yy / h - 0.5)
+        return np.clip(photo_texture(rng, h, w) * shade[..., None], 0.0, 1.0).astype(np.float32), True
     base = rng.uniform(0.1, 0.9, size=3).astype(np.float32)
     kind = rng.uniform()
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
@@ -293,6 +354,9 @@ def _scene_layers(rng: np.random.Generator, cfg: SyntheticConfig, canvas_w: int)
         a = dmin + 0.1 * span - min(0.0, b * canvas_w) - min(0.0, c * h)
     tex, textured = _make_texture(rng, h, canvas_w, cfg)
     layers = [_Layer(_Everywhere(), float(a), float(b), float(c), tex, textured)]
+    if cfg.curved_prob > 0 and rng.uniform() < cfg.curved_prob:
+        x0, y0 = rng.uniform(0, canvas_w), rng.uniform(0, h)
+        layers[0] = _curve(rng, layers[0], x0, y0, 0.5 * max(canvas_w, h), cfg, canvas_w)
 
     n_obj = int(rng.integers(cfg.min_objects, cfg.max_objects + 1))
     for _ in range(n_obj):
@@ -307,8 +371,86 @@ def _scene_layers(rng: np.random.Generator, cfg: SyntheticConfig, canvas_w: int)
         oc = rng.uniform(-max_slope, max_slope)
         oa = d_c - ob * cx - oc * cy
         tex, textured = _make_texture(rng, h, canvas_w, cfg)
-        layers.append(_Layer(shape, float(oa), float(ob), float(oc), tex, textured))
+        layer = _Layer(shape, float(oa), float(ob), float(oc), tex, textured)
+        if cfg.curved_prob > 0 and rng.uniform() < cfg.curved_prob:
+            layer = _curve(rng, layer, cx, cy, radius, cfg, canvas_w)
+        layers.append(_within_range(layer, cx, cy, cfg))
     return layers
+
+
+def _within_range(layer: _Layer, cx: float, cy: float, cfg: SyntheticConfig) -> _Layer:
+    """Flatten ``layer`` about (cx, cy) until its disparity on the left view's pixels is in range.
+
+    The slant bound above uses the object's nominal radius, which elongated outlines exceed; this
+    checks the ground truth itself, on the integer pixel grid where it is reported, and halves the
+    slopes and curvatures (keeping d(cx, cy)) until it lies in [min_disparity, max_disparity).
+    """
+    ys, xs = np.mgrid[0 : cfg.height, 0 : cfg.width].astype(np.float64)
+    inside = layer.shape.contains(xs, ys)
+    if not inside.any():
+        return layer
+    xs, ys = xs[inside], ys[inside]
+    d_c = float(layer.disparity(cx, cy))
+    for _ in range(12):
+        d = layer.disparity(xs, ys)
+        if d.min() >= cfg.min_disparity and d.max() < cfg.max_disparity:
+            return layer
+        e, f, g = 0.5 * layer.e, 0.5 * layer.f, 0.5 * layer.g
+        # slopes at the centre, halved; then a puts d(cx, cy) back where it was
+        bx = 0.5 * (layer.b + 2 * layer.e * cx + layer.g * cy) - 2 * e * cx - g * cy
+        by = 0.5 * (layer.c + 2 * layer.f * cy + layer.g * cx) - 2 * f * cy - g * cx
+        a = d_c - (bx * cx + by * cy + e * cx * cx + f * cy * cy + g * cx * cy)
+        layer = _Layer(layer.shape, a, bx, by, layer.texture, layer.textured, e, f, g)
+    flat = float(np.clip(d_c, cfg.min_disparity, cfg.max_disparity - 1e-3))
+    return _Layer(layer.shape, flat, 0.0, 0.0, layer.texture, layer.textured)
+
+
+def _curve(
+    rng: np.random.Generator, layer: _Layer, x0: float, y0: float, extent: float, cfg: SyntheticConfig, canvas_w: int
+) -> _Layer:
+    """``layer`` bent into a quadratic surface around (x0, y0): a bulge, a dent, a cylinder or a saddle.
+
+    The added disparity k1·(x-x0)² + k2·(y-y0)² + k3·(x-x0)·(y-y0) reaches about ``bulge`` px at
+    distance ``extent``. The proposal is checked on a 2-px grid of the layer's whole extent over the
+    canvas: it must keep the disparity in [min_disparity, max_disparity - 1) and |∂d/∂x| < 0.45, or
+    it is halved (four times at most, then the plane is kept), so the right view stays exact.
+    """
+    span = cfg.max_disparity - cfg.min_disparity
+    bulge = span * rng.uniform(0.03, 0.25) * (1.0 if rng.uniform() < 0.5 else -1.0)
+    kind = rng.uniform()
+    if kind < 0.4:  # sphere-like bulge or dent
+        u = np.array([1.0, 1.0, 0.0]) * rng.uniform(0.5, 1.0, size=3)
+    elif kind < 0.8:  # cylinder, vertical or horizontal axis
+        u = np.array([1.0, 0.0, 0.0]) if rng.uniform() < 0.6 else np.array([0.0, 1.0, 0.0])
+    else:  # saddle / twisted
+        u = np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(-1.5, 1.5)])
+    k1, k2, k3 = (bulge / max(extent, 4.0) ** 2) * u
+    ys, xs = np.mgrid[0 : cfg.height : 2, 0:canvas_w:2].astype(np.float64)
+    inside = layer.shape.contains(xs, ys)
+    if not inside.any():
+        return layer
+    xs, ys = xs[inside], ys[inside]
+    for _ in range(5):
+        cand = _Layer(
+            layer.shape,
+            a=layer.a + k1 * x0 * x0 + k2 * y0 * y0 + k3 * x0 * y0,
+            b=layer.b - 2.0 * k1 * x0 - k3 * y0,
+            c=layer.c - 2.0 * k2 * y0 - k3 * x0,
+            texture=layer.texture,
+            textured=layer.textured,
+            e=k1,
+            f=k2,
+            g=k3,
+        )
+        d = cand.disparity(xs, ys)
+        if (
+            d.min() >= cfg.min_disparity
+            and d.max() < cfg.max_disparity - 1.0
+            and np.abs(cand.slope_x(xs, ys)).max() < 0.45
+        ):
+            return cand
+        k1, k2, k3 = 0.5 * k1, 0.5 * k2, 0.5 * k3
+    return layer
 
 
 def _bilinear(tex: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -340,6 +482,35 @@ def _blur(img: np.ndarray, sigma: float) -> np.ndarray:
     pad = np.pad(img, ((radius, radius), (radius, radius), (0, 0)), mode="edge")
     tmp = sum(k[i] * pad[:, i : i + img.shape[1]] for i in range(len(k)))
     return np.asarray(sum(k[i] * tmp[i : i + img.shape[0]] for i in range(len(k))), dtype=np.float32)
+
+
+def _illumination(rng: np.random.Generator, h: int, w: int, amplitude: float) -> np.ndarray:
+    """A smooth multiplicative light field of one camera, (h, w) float32 around 1.
+
+    A linear gradient (light falling off across the view) plus radial vignetting about a random
+    centre, each up to ``amplitude``: the two views of a real rig differ by such fields (lens
+    vignetting, non-Lambertian surfaces lit from the side).
+    """
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    u, v = xx / w - 0.5, yy / h - 0.5
+    gx, gy = rng.uniform(-amplitude, amplitude, size=2)
+    cx, cy = rng.uniform(-0.2, 0.2, size=2)
+    vig = rng.uniform(0.0, amplitude) * ((u - cx) ** 2 + (v - cy) ** 2) * 2.0
+    return np.asarray(1.0 + gx * u + gy * v - vig, dtype=np.float32)
+
+
+def _maybe_jpeg(rng: np.random.Generator, img: np.ndarray, prob: float) -> np.ndarray:
+    """JPEG-compress a uint8 RGB view with probability ``prob`` at quality 55-95 (robots send JPEG)."""
+    if rng.uniform() >= prob:
+        return img
+    import cv2
+
+    quality = int(rng.integers(55, 96))
+    ok, buf = cv2.imencode(".jpg", img[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, quality])
+    decoded = cv2.imdecode(buf, cv2.IMREAD_COLOR) if ok else None
+    if decoded is None:
+        raise RuntimeError("JPEG round trip failed")
+    return np.ascontiguousarray(decoded[..., ::-1])
 
 
 def _to_uint8(img: np.ndarray) -> np.ndarray:
@@ -377,9 +548,9 @@ def generate_scene(cfg: SyntheticConfig, rng: np.random.Generator) -> SyntheticS
     right_id = np.full((h, w), -1, dtype=np.int16)
     right_xl = np.zeros((h, w))
     for k, layer in enumerate(layers):
-        xl = (xx + layer.a + layer.c * yy) / (1.0 - layer.b)
+        xl, exists = layer.left_x(xx, yy)
         d = xl - xx
-        closer = layer.shape.contains(xl, yy) & (d > best_r) & (xl <= canvas_w - 1)
+        closer = exists & layer.shape.contains(xl, yy) & (d > best_r) & (xl <= canvas_w - 1)
         best_r[closer] = d[closer]
         right_id[closer] = k
         right_xl[closer] = xl[closer]
@@ -409,12 +580,20 @@ def generate_scene(cfg: SyntheticConfig, rng: np.random.Generator) -> SyntheticS
     if cfg.photometric:
         if rng.uniform() < cfg.blur_prob:
             sigma = float(rng.uniform(0.3, 0.8))
-            left, right = _blur(left, sigma), _blur(right, sigma)
+            sigma_r = sigma * float(rng.uniform(1.0 - cfg.blur_asym, 1.0 + cfg.blur_asym)) if cfg.blur_asym else sigma
+            left, right = _blur(left, sigma), _blur(right, sigma_r)
+        if cfg.view_light > 0:
+            left = left * _illumination(rng, h, w, cfg.view_light)[..., None]
+            right = right * _illumination(rng, h, w, cfg.view_light)[..., None]
         left = _photometric(rng, left)
         right = _photometric(rng, right)
+    left_u8, right_u8 = _to_uint8(left), _to_uint8(right)
+    if cfg.photometric and cfg.jpeg_prob > 0:
+        left_u8 = _maybe_jpeg(rng, left_u8, cfg.jpeg_prob)
+        right_u8 = _maybe_jpeg(rng, right_u8, cfg.jpeg_prob)
     return SyntheticScene(
-        left=_to_uint8(left),
-        right=_to_uint8(right),
+        left=left_u8,
+        right=right_u8,
         disparity=disparity,
         occlusion=occlusion,
         layers=left_id,

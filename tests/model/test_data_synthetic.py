@@ -84,3 +84,94 @@ def test_fast_enough_to_feed_training() -> None:
     for i in range(5):
         generate_scene(cfg, np.random.default_rng(i))
     assert (time.perf_counter() - t) / 5 < 0.5  # a training step takes seconds
+
+
+PHOTO_SCENES = dict(photo_prob=0.8, curved_prob=0.6, min_objects=3, max_objects=8)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3, 4, 5])
+def test_photo_textured_curved_scenes_keep_exact_ground_truth(seed: int) -> None:
+    # the same geometric check as above, on FlyingThings-style scenes: photographs on curved surfaces
+    cfg = SyntheticConfig(height=96, width=160, max_disparity=48, photometric=False, **PHOTO_SCENES)
+    s = generate_scene(cfg, np.random.default_rng([seed, 7]))
+    xr = np.arange(cfg.width)[None, :] - s.disparity
+    on_grid = np.abs(xr - np.round(xr)) < 0.1
+    sel = ~s.occlusion & s.textured & _interior(s.layers) & on_grid
+    assert sel.sum() > 100
+    err = np.abs(_warp_right_to_left(s.right, s.disparity) - s.left.astype(np.float64)).mean(-1)
+    wrong = np.abs(_warp_right_to_left(s.right, s.disparity + 1.5) - s.left.astype(np.float64)).mean(-1)
+    assert float(np.median(err[sel])) < 2.0
+    assert float(np.mean(err[sel])) < 0.3 * float(np.mean(wrong[sel]))
+    assert s.disparity.min() >= cfg.min_disparity - 1e-4 and s.disparity.max() < cfg.max_disparity
+
+
+def test_curved_layers_invert_the_warp_exactly() -> None:
+    from model.data.synthetic import _curve, _Everywhere, _Layer
+
+    cfg = SyntheticConfig(height=64, width=128, max_disparity=64, curved_prob=1.0)
+    tex = np.zeros((64, 200, 3), np.float32)
+    plane = _Layer(_Everywhere(), a=20.0, b=0.05, c=0.1, texture=tex, textured=True)
+    bent = [_curve(np.random.default_rng(i), plane, 100.0, 32.0, 100.0, cfg, 200) for i in range(20)]
+    curved = [layer for layer in bent if layer.curved]
+    assert len(curved) >= 15  # proposals are only rarely rejected for this plane
+    ys, xs = np.mgrid[0:64, 0:200].astype(np.float64)
+    for layer in curved:
+        d = layer.disparity(xs, ys)
+        assert d.min() >= cfg.min_disparity and d.max() < cfg.max_disparity
+        assert np.abs(layer.slope_x(xs, ys)).max() < 0.45
+        # x_r = x - d(x, y) maps back to x through the closed-form inverse
+        back, ok = layer.left_x(xs - d, ys)
+        assert ok.all()
+        np.testing.assert_allclose(back, xs, atol=1e-9)
+    # the surfaces really bend: the second difference along x is 2e, not 0
+    assert max(abs(layer.e) for layer in curved) > 1e-4
+
+
+def test_photo_bank_leaves_out_the_test_pair() -> None:
+    from skimage.data import stereo_motorcycle
+
+    from model.data.photos import PHOTO_FILES, load_photo_bank
+
+    assert not any("motorcycle" in name for name in PHOTO_FILES)
+    bank = load_photo_bank()
+    assert len(bank) == len(PHOTO_FILES) >= 15
+    left, right, _ = stereo_motorcycle()
+    for photo in bank:
+        assert photo.dtype == np.float32 and photo.ndim == 3 and photo.shape[2] == 3
+        assert photo.min() >= 0.0 and photo.max() <= 1.0
+        if photo.shape[:2] == left.shape[:2]:  # no view of the test pair, under any other name
+            assert not np.allclose(photo, left / 255.0, atol=0.02)
+            assert not np.allclose(photo, right / 255.0, atol=0.02)
+
+
+def test_photo_textures_have_the_statistics_of_photographs() -> None:
+    from scipy.stats import kurtosis
+
+    from model.data.synthetic import _make_texture
+
+    def gradient_kurtosis(photo_prob: float) -> float:
+        cfg = SyntheticConfig(photo_prob=photo_prob, textureless_prob=0.0, repetitive_prob=0.0)
+        textures = [_make_texture(np.random.default_rng(i), 96, 192, cfg)[0] for i in range(20)]
+        return float(np.median([kurtosis(np.diff(t.mean(-1), axis=1).ravel()) for t in textures]))
+
+    # natural images have heavy-tailed gradients (flat regions and sharp edges); Gaussian 1/f noise
+    # has near-Gaussian ones (excess kurtosis ~0): measured 7.3 against 0.3
+    assert gradient_kurtosis(1.0) > 3.0
+    assert gradient_kurtosis(0.0) < 1.5
+
+
+def test_views_get_their_own_illumination() -> None:
+    cfg = SyntheticConfig(height=96, width=192, max_disparity=64, view_light=0.15, **PHOTO_SCENES)
+    off = SyntheticConfig(height=96, width=192, max_disparity=64, view_light=0.0, **PHOTO_SCENES)
+
+    def half_ratio_gap(c: SyntheticConfig, i: int) -> float:
+        # how differently the two views' brightness changes from the left half to the right half
+        s = generate_scene(c, np.random.default_rng(100 + i))
+        lf, rt = s.left.astype(np.float32), s.right.astype(np.float32)
+        left_ratio = lf[:, 96:].mean() / max(lf[:, :96].mean(), 1.0)
+        right_ratio = rt[:, 96:].mean() / max(rt[:, :96].mean(), 1.0)
+        return abs(float(left_ratio - right_ratio))
+
+    with_light = np.median([half_ratio_gap(cfg, i) for i in range(16)])
+    without = np.median([half_ratio_gap(off, i) for i in range(16)])
+    assert with_light > 1.5 * without, (with_light, without)

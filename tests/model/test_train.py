@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -126,3 +127,27 @@ def test_relu_to_mish_switch_keeps_weights(tmp_path: Path) -> None:
     tr.switch_to_mish()  # same layout: a state dict moves between activations unchanged
     for k, v in tr.net.state_dict().items():
         assert torch.equal(v, before[k])
+
+
+def test_cpu_bf16_autocast_and_monitor_are_logged(tmp_path: Path) -> None:
+    import json
+
+    from model.train import _autocast_dtype
+
+    assert _autocast_dtype(torch.device("cpu"), "bf16") is torch.bfloat16
+    assert _autocast_dtype(torch.device("cpu"), "fp32") is None
+    with pytest.raises(ValueError, match="fp16 needs CUDA"):
+        _autocast_dtype(torch.device("cpu"), "fp16")
+    torch.set_num_threads(1)
+    tr = Trainer(
+        _cfg(tmp_path, max_steps=2, precision="bf16", monitor=dict(TINY), monitor_every=2, val=None)
+    )
+    loss, terms = tr.train_step(next(tr._loader()))
+    assert np.isfinite(loss) and len(terms) == 9
+    # master weights and Adam state stay fp32 under autocast
+    assert all(p.dtype == torch.float32 for p in tr.net.parameters())
+    tr.fit()
+    records = [json.loads(line) for line in (tr.run_dir / "metrics.jsonl").read_text().splitlines()]
+    monitors = [r for r in records if "monitor" in r]
+    assert len(monitors) == 1 and monitors[0]["step"] == 2
+    assert monitors[0]["monitor"]["pixels"] == 64 * 128 and monitors[0]["monitor"]["epe"] > 0
