@@ -2,7 +2,7 @@
 PY ?= .venv/bin/python
 TORCH ?= torch==2.13.0
 
-.PHONY: install serve test lint typecheck bench bench-service proto deploy-check clean
+.PHONY: install serve test lint typecheck bench bench-service proto deploy-check image image-gpu lock stack-test clean
 
 # A fresh virtual environment with the CPU build of torch (pinned for development and CI) and every
 # extra. A GPU host installs its CUDA build of torch first and runs `make install TORCH=torch`.
@@ -38,6 +38,27 @@ bench-service: .venv/.installed  ## service overhead and throughput table of the
 
 deploy-check: .venv/.installed  ## compose, hadolint, promtool, nginx -t, Grafana JSON
 	bash deploy/ci_checks.sh
+
+# Images (docs/deploy.md §2). Offline sites and machines without a registry (like CI's):
+#   make image BASE_IMAGE=cfnet-base:bookworm WHEELS=/opt/wheels EXTRA_CA="/usr/local/share/ca-certificates/*.crt"
+# after deploy/airgap/base-image.sh. PIP_INDEX_URL / PIP_NO_INDEX=1 reach pip as well.
+IMAGE ?= cfnet-service
+BASE_IMAGE ?= debian:bookworm-slim
+IMAGE_ENV = BASE_IMAGE="$(BASE_IMAGE)" WHEELS="$(WHEELS)" EXTRA_CA="$(EXTRA_CA)" PIP_INDEX_URL="$(PIP_INDEX_URL)" \
+	PIP_EXTRA_INDEX_URL="$(PIP_EXTRA_INDEX_URL)" PIP_NO_INDEX="$(PIP_NO_INDEX)" DOCKER_BUILD_ARGS="$(DOCKER_BUILD_ARGS)"
+
+image:  ## the CPU image cfnet-service:cpu (torch 2.13.0+cpu from docker/requirements/cpu.lock)
+	$(IMAGE_ENV) bash docker/build.sh cpu $(IMAGE):cpu
+
+image-gpu:  ## the GPU image cfnet-service:gpu (PyPI's CUDA torch from docker/requirements/gpu.lock)
+	$(IMAGE_ENV) bash docker/build.sh gpu $(IMAGE):gpu
+
+lock: .venv/.installed  ## regenerate docker/requirements/*.lock from pyproject.toml (uv, with hashes)
+	$(PY) -m pip install -q "uv==0.13.15"
+	bash docker/requirements/lock.sh
+
+stack-test: .venv/.installed  ## the compose stack end to end (needs a Docker engine and the CPU image)
+	OMP_WAIT_POLICY=PASSIVE $(PY) -m pytest -q -p no:cacheprovider tests/stack
 
 clean:
 	rm -rf .venv .pytest_cache .mypy_cache .ruff_cache *.egg-info

@@ -297,11 +297,45 @@ def test_dockerfile_passes_hadolint(tmp_path: Path) -> None:
     assert subprocess.run([hadolint, "--failure-threshold", "error", str(bad)], capture_output=True).returncode != 0
 
 
+def _locked_requirements() -> set[str]:
+    """Normalised names of the project's dependencies and its image extras (docker/requirements/lock.sh)."""
+    import tomllib
+
+    project = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
+    script = (REPO / "docker" / "requirements" / "lock.sh").read_text()
+    extras = re.search(r"LOCK_EXTRAS:-([a-z0-9_ -]+)\}", script)
+    assert extras, "lock.sh names its extras"
+    wanted = list(project["dependencies"])
+    for extra in extras.group(1).split():
+        wanted += project["optional-dependencies"][extra]
+    names = {re.split(r"[\s<>=!~;\[]", req, maxsplit=1)[0] for req in wanted}
+    return {re.sub(r"[-_.]+", "-", n).lower() for n in names if not n.startswith("cfnet-service")}
+
+
 def test_dockerfile_shape() -> None:
     text = (REPO / "docker" / "Dockerfile").read_text()
     stages = re.findall(r"^FROM (\S+)(?: AS (\w+))?", text, re.M)
     assert stages[0] == ("${BASE_IMAGE}", "base") and len(stages) >= 3
-    assert re.search(r"^ARG BASE_IMAGE=nvidia/cuda:\S+-runtime-", text, re.M)
+    # one Debian base for the CPU and the GPU image (PyPI's CUDA torch brings its own libraries)
+    assert re.search(r"^ARG BASE_IMAGE=debian:bookworm-slim$", text, re.M)
+    # offline sites: pip's index, a wheel folder and an extra CA bundle are build arguments
+    for arg in ("PIP_INDEX_URL", "PIP_FIND_LINKS", "PIP_NO_INDEX", "EXTRA_CA_CERTS", "LOCK"):
+        assert re.search(rf"^ARG {arg}=", text, re.M), arg
+    # every dependency from a lock file, hash-checked; no blanket compileall of the venv (torch
+    # ships 3.12-only files that fail it on Python 3.10/3.11)
+    assert 'pip install --require-hashes -r "${LOCK}"' in text
+    assert not re.search(r"compileall[^\n]*/opt/venv", text)
+    for variant in ("cpu", "gpu"):
+        lock = (REPO / "docker" / "requirements" / f"{variant}.lock").read_text()
+        pins = dict(re.findall(r"^([a-z0-9._-]+)==(\S+) \\$", lock, re.M))
+        assert pins["torch"] == ("2.13.0+cpu" if variant == "cpu" else "2.13.0"), variant
+        # the lock covers what pyproject.toml asks for (regenerate: make lock)
+        assert _locked_requirements() <= set(pins), f"{variant}.lock is stale: run make lock"
+        assert all(
+            re.search(rf"^{re.escape(n)}=={re.escape(v)} \\\n    --hash=sha256:[0-9a-f]{{64}}", lock, re.M)
+            for n, v in pins.items()
+        ), variant
+    assert "nvidia" not in (REPO / "docker" / "requirements" / "cpu.lock").read_text()
     assert (
         re.search(r"^USER 10001", text, re.M)
         and "HEALTHCHECK" in text
