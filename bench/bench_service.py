@@ -178,7 +178,7 @@ def grpc_runs(server: ServiceProcess, args: argparse.Namespace, files: list[dict
 
     frames = [Frame(f["left"][1], f["right"][1], frame_id=str(i)) for i, f in enumerate(files)]
     out: dict[str, Any] = {}
-    with StereoClient(server.grpc_target) as client:
+    with StereoClient(server.grpc_target, plaintext=True) as client:
 
         def unary(i: int) -> float:
             t0 = time.perf_counter()

@@ -1,19 +1,23 @@
 """ROS 2 bags (rosbag2 SQLite or MCAP) through ``rosbags``, no ROS install needed.
 
 :func:`read_stereo_pairs` pairs the left and right images of a bag by header timestamp and
-takes the focal length and baseline from the CameraInfo topics (``f = P[0]`` of the left
-camera, ``B = -P[3] / P[0]`` of the right one, the rectified-projection convention).
+gives each pair the camera parameters of its own stamp: ``f = P[0]`` of the left CameraInfo
+nearest the left image's stamp, ``B = -P[3] / P[0]`` of the right CameraInfo nearest the right
+image's (the rectified-projection convention), each within ``max_dt_s``. A pair waits for its
+CameraInfo, which a camera driver may write after the images.
 :class:`DisparityBagWriter` writes each result as a ``stereo_msgs/msg/DisparityImage`` (32FC1,
 with ``f``, ``T``, the valid window and min/max disparity) and the uncertainty as a 32FC1
-``sensor_msgs/msg/Image``, stamped like the left image.
+``sensor_msgs/msg/Image``, stamped like the left image. Unknown ``f`` or ``T`` (no CameraInfo
+for the pair) are written as NaN, never as 0.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 from collections import deque
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -40,9 +44,14 @@ def typestore() -> Any:
     return get_typestore(Stores.ROS2_HUMBLE)
 
 
+#: Pairs whose CameraInfo did not come that are each named in a warning (then only counted).
+_WARN_PAIRS = 5
+
+
 @dataclass
 class BagPair:
-    """A left and right image with equal (or nearest) timestamps."""
+    """A left and right image with equal (or nearest) timestamps, and their camera parameters
+    (None: unknown, no CameraInfo within the pairing window)."""
 
     stamp_ns: int
     header: Any  # the left image's std_msgs/Header
@@ -80,6 +89,55 @@ def image_array(msg: Any) -> np.ndarray:
     return np.ascontiguousarray(pixels[:, :, :3])
 
 
+@dataclass
+class _InfoTrack:
+    """The CameraInfo messages of one topic seen so far: (header stamp ns, value) in bag order."""
+
+    topic: str
+    max_dt_ns: int
+    infos: deque[tuple[int, float | None]] = field(default_factory=deque)
+    latest_ns: int | None = None
+
+    def add(self, stamp_ns: int, value: float | None) -> None:
+        self.infos.append((stamp_ns, value))
+        self.latest_ns = stamp_ns if self.latest_ns is None else max(self.latest_ns, stamp_ns)
+
+    def settled(self, stamp_ns: int) -> bool:
+        """No later message can be nearer to ``stamp_ns`` than one already seen (stamps of a
+        topic grow): an exact match was seen, or the topic has reached the stamp."""
+        return self.latest_ns is not None and self.latest_ns >= stamp_ns
+
+    def nearest(self, stamp_ns: int) -> tuple[int, float | None] | None:
+        best = min(self.infos, key=lambda info: abs(info[0] - stamp_ns), default=None)
+        return best if best is not None and abs(best[0] - stamp_ns) <= self.max_dt_ns else None
+
+    def forget_before(self, stamp_ns: int) -> None:
+        while self.infos and self.infos[0][0] < stamp_ns:
+            self.infos.popleft()
+
+
+@dataclass
+class _Held:
+    """A matched pair waiting for its CameraInfo."""
+
+    left: tuple[int, Any, Any]  # (stamp ns, header, image)
+    right: tuple[int, Any, Any]
+
+
+def _camera_value(
+    track: _InfoTrack | None, stamp_ns: int, what: str, missing: list[str]
+) -> float | None:
+    if track is None:
+        return None
+    info = track.nearest(stamp_ns)
+    if info is None:
+        missing.append(f"no {track.topic} within {track.max_dt_ns / 1e6:g} ms")
+        return None
+    if info[1] is None:
+        missing.append(f"{track.topic} at {info[0]} has no {what}")
+    return info[1]
+
+
 def read_stereo_pairs(
     path: Path,
     left_topic: str,
@@ -87,51 +145,102 @@ def read_stereo_pairs(
     left_info_topic: str | None = None,
     right_info_topic: str | None = None,
     max_dt_s: float = 0.005,
+    info_wait_s: float = 2.0,
 ) -> Iterator[BagPair]:
     """Pairs of ``left_topic`` and ``right_topic`` whose stamps differ by at most ``max_dt_s``,
-    in bag order; unmatched images are logged and skipped."""
+    in bag order; unmatched images are logged and skipped.
+
+    With the info topics, each pair takes the focal length of the left CameraInfo whose stamp
+    is nearest the left image's and the baseline of the right CameraInfo nearest the right
+    image's, each within ``max_dt_s``. A pair is held until both are settled: the info topic
+    reached the image's stamp, or images ``info_wait_s`` (by stamp) newer arrived, or the bag
+    ended; pairs come out in order. A pair without its CameraInfo gets a warning and None
+    (unknown) for the missing value, never 0.
+    """
     store = typestore()
     max_dt = int(max_dt_s * 1e9)
-    focal: float | None = None
-    baseline: float | None = None
+    wait = int(info_wait_s * 1e9)
+    left_info = _InfoTrack(left_info_topic, max_dt) if left_info_topic else None
+    right_info = _InfoTrack(right_info_topic, max_dt) if right_info_topic else None
     lefts: deque[tuple[int, Any, Any]] = deque()
     rights: deque[tuple[int, Any, Any]] = deque()
-    unmatched = 0
+    held: deque[_Held] = deque()
+    newest = 0  # the newest image stamp so far
+    unmatched = pairs = incomplete = 0
+
+    def release(final: bool) -> Iterator[BagPair]:
+        nonlocal pairs, incomplete
+        while held:
+            pair = held[0]
+            expired = final or newest - min(pair.left[0], pair.right[0]) > wait
+            for track, entry in ((left_info, pair.left), (right_info, pair.right)):
+                if track is not None and not expired and not track.settled(entry[0]):
+                    return
+            held.popleft()
+            missing: list[str] = []
+            focal = _camera_value(left_info, pair.left[0], "focal length (P[0] = K[0] = 0)", missing)
+            baseline = _camera_value(right_info, pair.right[0], "baseline (P[3] = 0)", missing)
+            pairs += 1
+            if missing:
+                incomplete += 1
+                if incomplete <= _WARN_PAIRS:
+                    logger.warning(
+                        "%s: pair %019d has %s: its f/T stay unknown (NaN in an output bag, no depth)%s",
+                        path, pair.left[0], "; ".join(missing),
+                        "; further such pairs are only counted" if incomplete == _WARN_PAIRS else "",
+                    )  # fmt: skip
+            yield BagPair(pair.left[0], pair.left[1], pair.left[2], pair.right[2], focal, baseline)
+        # CameraInfo older than every pair still to come (within the windows) cannot match any more.
+        horizon = newest - wait - max_dt
+        for track in (left_info, right_info):
+            if track is not None:
+                track.forget_before(horizon)
+
     with AnyReader([Path(path)], default_typestore=store) as reader:
         topics = {left_topic, right_topic} | {t for t in (left_info_topic, right_info_topic) if t}
-        missing = topics - {c.topic for c in reader.connections}
-        if missing:
+        missing_topics = topics - {c.topic for c in reader.connections}
+        if missing_topics:
             present = sorted(c.topic for c in reader.connections)
-            raise ValueError(f"{path}: no topic(s) {sorted(missing)}; it has {present}")
+            raise ValueError(f"{path}: no topic(s) {sorted(missing_topics)}; it has {present}")
         connections = [c for c in reader.connections if c.topic in topics]
         for connection, _, raw in reader.messages(connections=connections):
             msg: Any = reader.deserialize(raw, connection.msgtype)
-            if connection.topic == left_info_topic:
-                focal = float(msg.p[0] or msg.k[0])
-                continue
-            if connection.topic == right_info_topic:
+            if connection.topic in (left_info_topic, right_info_topic):
+                if connection.msgtype != CAMERA_INFO:
+                    raise ValueError(f"{connection.topic} is a {connection.msgtype}, not a {CAMERA_INFO}")
                 fx = float(msg.p[0] or msg.k[0])
-                baseline = -float(msg.p[3]) / fx if fx and msg.p[3] else None
+                if connection.topic == left_info_topic and left_info is not None:
+                    left_info.add(_stamp_ns(msg.header), fx or None)
+                if connection.topic == right_info_topic and right_info is not None:
+                    right_info.add(_stamp_ns(msg.header), -float(msg.p[3]) / fx if fx and msg.p[3] else None)
+                yield from release(final=False)
                 continue
             if connection.msgtype not in (IMAGE, COMPRESSED):
                 raise ValueError(f"{connection.topic} is a {connection.msgtype}, not an image")
             image = bytes(msg.data) if connection.msgtype == COMPRESSED else image_array(msg)
             entry = (_stamp_ns(msg.header), msg.header, image)
+            newest = max(newest, entry[0])
             mine, other = (lefts, rights) if connection.topic == left_topic else (rights, lefts)
             best = min(other, key=lambda e: abs(e[0] - entry[0]), default=None)
             if best is not None and abs(best[0] - entry[0]) <= max_dt:
                 other.remove(best)
-                left, right = (entry, best) if mine is lefts else (best, entry)
-                yield BagPair(left[0], left[1], left[2], right[2], focal, baseline)
+                held.append(_Held(entry, best) if mine is lefts else _Held(best, entry))
             else:
                 mine.append(entry)
             for queue in (lefts, rights):  # forget images far older than the newest one
                 while queue and entry[0] - queue[0][0] > max(max_dt, 1_000_000_000):
                     queue.popleft()
                     unmatched += 1
+            yield from release(final=False)
+        yield from release(final=True)
     unmatched += len(lefts) + len(rights)
     if unmatched:
         logger.warning("%s: %d image(s) had no partner within %.1f ms", path, unmatched, max_dt_s * 1e3)
+    if incomplete:
+        logger.warning(
+            "%s: %d of %d pair(s) had no CameraInfo within %.1f ms of their stamps: f/T unknown (NaN) for them",
+            path, incomplete, pairs, max_dt_s * 1e3,
+        )  # fmt: skip
 
 
 class DisparityBagWriter:
@@ -184,8 +293,9 @@ class DisparityBagWriter:
         message = self.types[DISPARITY](
             header=pair.header,
             image=self._image(pair.header, result.disparity),
-            f=float(pair.focal_px or 0.0),
-            t=float(pair.baseline_m or 0.0),
+            # Unknown camera parameters are NaN: a 0 would read as a value (and f·T/d = 0 m).
+            f=float(pair.focal_px) if pair.focal_px is not None else math.nan,
+            t=float(pair.baseline_m) if pair.baseline_m is not None else math.nan,
             valid_window=roi,
             min_disparity=0.0,
             max_disparity=self.max_disparity,

@@ -1,15 +1,23 @@
 """``python -m service.client``: send pairs (files, folders or a ROS 2 bag) to the service.
 
-    python -m service.client left.png right.png --out out/                      # one pair, gRPC stream
-    python -m service.client pairs/ --transport http --http-url http://robot-gw:8080 --out out/
-    python -m service.client left/ right/ --transport grpc-unary --concurrency 4 --out out/
+    export CFNET_CLIENT_CA=fleet-ca.crt CFNET_CLIENT_CERT=robot-001.crt CFNET_CLIENT_KEY=robot-001.key
+    python -m service.client left.png right.png --grpc-target edge.example:443 --out out/  # mTLS, gRPC stream
+    python -m service.client pairs/ --transport http --http-url https://edge.example --out out/
+    python -m service.client left/ right/ --transport grpc-unary --concurrency 4 \\
+        --grpc-target dns:///cfnet-headless.robots.svc.cluster.local:50051 --out out/
+    python -m service.client pairs/ --insecure --grpc-target 127.0.0.1:50051 --out out/   # plaintext
     python -m service.client --bag run.mcap --left-topic /stereo/left/image_rect \\
         --right-topic /stereo/right/image_rect --left-info-topic /stereo/left/camera_info \\
         --right-info-topic /stereo/right/camera_info --output-bag run_depth/
 
+gRPC speaks TLS unless --insecure is given; HTTP follows the URL (https:// TLS, http://
+plaintext). --ca, --cert, --key and --server-name default to CFNET_CLIENT_CA,
+CFNET_CLIENT_CERT, CFNET_CLIENT_KEY and CFNET_CLIENT_SERVER_NAME.
+
 It writes ``NAME_disparity.png`` (KITTI uint16), ``NAME.npz`` and ``NAME_preview.png`` per
 pair under ``--out``, prints one line per frame with its latency and a summary with the
-latency percentiles and the throughput; exit status 1 when a frame failed.
+latency percentiles and the throughput; exit status 1 when a frame failed, 2 when the run
+could not start or the connection failed (a TLS error names its cause).
 """
 
 from __future__ import annotations
@@ -31,7 +39,7 @@ import numpy as np
 from tqdm import tqdm
 
 from service.client.files import FORMATS, find_pairs, write_outputs
-from service.client.types import Frame, StereoClientError, StereoResult
+from service.client.types import Frame, StereoClientError, StereoResult, StereoTlsError
 
 logger = logging.getLogger("service.client")
 TRANSPORTS = ("http", "grpc-unary", "grpc-stream")
@@ -83,8 +91,20 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     )
     p.add_argument("inputs", nargs="*", type=Path, help="LEFT RIGHT files, LEFT_DIR RIGHT_DIR, or one folder of pairs")
     p.add_argument("--transport", choices=TRANSPORTS, default="grpc-stream", help="default: %(default)s")
-    p.add_argument("--http-url", default="http://127.0.0.1:8080", help="default: %(default)s")
-    p.add_argument("--grpc-target", default="127.0.0.1:50051", help="host:port, default: %(default)s")
+    p.add_argument("--http-url", default="http://127.0.0.1:8080", help="http:// or https://, default: %(default)s")
+    p.add_argument(
+        "--grpc-target",
+        default="127.0.0.1:50051",
+        help="host:port, dns:///name:port or ipv4:a:p,b:p (round robin over them), default: %(default)s",
+    )
+    p.add_argument("--insecure", action="store_true", help="gRPC without TLS (a plaintext server)")
+    p.add_argument("--ca", type=Path, help="CA bundle of the server certificate (env CFNET_CLIENT_CA)")
+    p.add_argument("--cert", type=Path, help="client certificate for mutual TLS (env CFNET_CLIENT_CERT)")
+    p.add_argument("--key", type=Path, help="its private key (env CFNET_CLIENT_KEY)")
+    p.add_argument(
+        "--server-name", help="name to check in the server certificate, e.g. when the target is an IP address "
+        "(env CFNET_CLIENT_SERVER_NAME)",
+    )  # fmt: skip
     p.add_argument("--out", type=Path, help="folder for the per-pair files")
     p.add_argument("--formats", default=",".join(FORMATS), help="comma-separated subset of kitti,npz,preview")
     p.add_argument("--focal-px", type=float, help="focal length in px (adds depth, with --baseline-m)")
@@ -93,13 +113,22 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--timeout-s", type=float, help="per-frame deadline")
     p.add_argument("--concurrency", type=int, default=1, help="requests in flight (http, grpc-unary)")
     p.add_argument("--skip-stale", action="store_true", help="grpc-stream: let the server skip stale frames")
-    p.add_argument("--retries", type=int, default=1, help="gRPC attempts of a unary call on UNAVAILABLE")
+    p.add_argument(
+        "--retries", type=int, default=3, help="gRPC attempts of a unary call on UNAVAILABLE (1-5, default 3)"
+    )
     p.add_argument("--bag", type=Path, help="a rosbag2 (SQLite or MCAP) to read the pairs from")
     p.add_argument("--left-topic", help="left sensor_msgs/Image or CompressedImage topic")
     p.add_argument("--right-topic", help="right image topic")
     p.add_argument("--left-info-topic", help="left CameraInfo (focal length)")
     p.add_argument("--right-info-topic", help="right CameraInfo (baseline from P)")
-    p.add_argument("--max-dt-ms", type=float, default=5.0, help="largest left/right stamp difference of a pair")
+    p.add_argument(
+        "--max-dt-ms", type=float, default=5.0,
+        help="largest stamp difference of a left/right pair, and of an image and its CameraInfo (default 5)",
+    )  # fmt: skip
+    p.add_argument(
+        "--info-wait-s", type=float, default=2.0,
+        help="how long (in bag stamps) a pair waits for its CameraInfo (default 2)",
+    )  # fmt: skip
     p.add_argument("--output-bag", type=Path, help="new bag with the DisparityImage and uncertainty topics")
     p.add_argument("--output-storage", choices=("mcap", "sqlite3"), default="mcap")
     p.add_argument("--output-topic-prefix", default="/cfnet")
@@ -115,7 +144,32 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     args.formats = tuple(f for f in args.formats.split(",") if f)
     if not set(args.formats) <= set(FORMATS):
         p.error(f"--formats: choose from {','.join(FORMATS)}")
+    if not 1 <= args.retries <= 5:
+        p.error("--retries: 1 to 5 (gRPC caps a retry policy at 5 attempts)")
     return args
+
+
+def _tls_args(args: argparse.Namespace) -> dict[str, Any]:
+    return {"ca_file": args.ca, "cert_file": args.cert, "key_file": args.key, "server_name": args.server_name}
+
+
+def grpc_client(args: argparse.Namespace, max_attempts: int | None = None) -> Any:
+    """The asyncio gRPC client the flags describe (TLS unless --insecure)."""
+    from service.client.grpc_client import AsyncStereoClient
+
+    return AsyncStereoClient(
+        args.grpc_target,
+        plaintext=args.insecure,
+        max_attempts=args.retries if max_attempts is None else max_attempts,
+        **_tls_args(args),
+    )
+
+
+def http_client(args: argparse.Namespace) -> Any:
+    """The asyncio HTTP client of --http-url (TLS for https://; TLS flags with http:// are refused)."""
+    from service.client.http_client import AsyncHttpStereoClient
+
+    return AsyncHttpStereoClient(args.http_url, **_tls_args(args))
 
 
 def _frame(args: argparse.Namespace, left: Any, right: Any, name: str, focal: Any, baseline: Any) -> Frame:
@@ -142,14 +196,24 @@ def _items(args: argparse.Namespace) -> tuple[Iterator[Item], int | None]:
             args.left_info_topic,
             args.right_info_topic,
             max_dt_s=args.max_dt_ms / 1e3,
+            info_wait_s=args.info_wait_s,
         )
+        if (args.focal_px is None and args.left_info_topic is None) or (
+            args.baseline_m is None and args.right_info_topic is None
+        ):
+            logger.warning(
+                "no --left-info-topic/--right-info-topic (or --focal-px/--baseline-m): f and T are unknown, "
+                "written as NaN in the output bag, and no depth is computed"
+            )
 
         def from_bag() -> Iterator[Item]:
             for pair in pairs:
-                focal = args.focal_px if args.focal_px is not None else pair.focal_px
-                baseline = args.baseline_m if args.baseline_m is not None else pair.baseline_m
-                if focal is None or baseline is None:
-                    focal = baseline = None
+                if args.focal_px is not None:
+                    pair.focal_px = args.focal_px
+                if args.baseline_m is not None:
+                    pair.baseline_m = args.baseline_m
+                known = pair.focal_px is not None and pair.baseline_m is not None
+                focal, baseline = (pair.focal_px, pair.baseline_m) if known else (None, None)
                 yield Item(pair.name, _frame(args, pair.left, pair.right, pair.name, focal, baseline), pair)
 
         return from_bag(), None
@@ -179,20 +243,14 @@ async def _aitems(items: Iterator[Item]) -> AsyncIterator[Item]:
 
 async def _unary(args: argparse.Namespace, items: Iterator[Item]) -> AsyncIterator[tuple[Item, StereoResult, float]]:
     """Unary calls (HTTP or gRPC), ``--concurrency`` in flight, answered in input order."""
-    client: Any
-    if args.transport == "http":
-        from service.client.http_client import AsyncHttpStereoClient
-
-        client = AsyncHttpStereoClient(args.http_url)
-    else:
-        from service.client.grpc_client import AsyncStereoClient
-
-        client = AsyncStereoClient(args.grpc_target, max_attempts=args.retries)
+    client = http_client(args) if args.transport == "http" else grpc_client(args)
 
     async def one(item: Item) -> tuple[Item, StereoResult, float]:
         t0 = time.perf_counter()
         try:
             result = await client.predict(item.frame)
+        except StereoTlsError:
+            raise  # the same for every frame: stop with the cause
         except StereoClientError as exc:
             result = StereoResult(
                 item.name, 0, "error", error_code=exc.code, error_reason=exc.reason, error_message=exc.message
@@ -215,8 +273,6 @@ async def _unary(args: argparse.Namespace, items: Iterator[Item]) -> AsyncIterat
 
 async def _stream(args: argparse.Namespace, items: Iterator[Item]) -> AsyncIterator[tuple[Item, StereoResult, float]]:
     """One StreamPredict call; latency from sending a frame to receiving its answer."""
-    from service.client.grpc_client import AsyncStereoClient
-
     sent: deque[tuple[Item, float]] = deque()
 
     async def frames() -> AsyncIterator[Frame]:
@@ -224,7 +280,7 @@ async def _stream(args: argparse.Namespace, items: Iterator[Item]) -> AsyncItera
             sent.append((item, time.perf_counter()))
             yield item.frame
 
-    async with AsyncStereoClient(args.grpc_target) as client:
+    async with grpc_client(args) as client:
         async for result in client.stream_predict(frames()):
             item, t0 = sent.popleft()
             yield item, result, time.perf_counter() - t0
@@ -284,13 +340,9 @@ async def run(args: argparse.Namespace) -> Summary:
 async def _max_disparity(args: argparse.Namespace) -> float:
     """The service's max_disparity (DisparityImage.max_disparity)."""
     if args.transport == "http":
-        from service.client.http_client import AsyncHttpStereoClient
-
-        async with AsyncHttpStereoClient(args.http_url) as http:
+        async with http_client(args) as http:
             return float((await http.model_info()).get("max_disparity") or 0)
-    from service.client.grpc_client import AsyncStereoClient
-
-    async with AsyncStereoClient(args.grpc_target) as client:
+    async with grpc_client(args) as client:
         return float((await client.model_info()).get("max_disparity") or 0)
 
 

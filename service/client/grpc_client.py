@@ -1,19 +1,30 @@
 """gRPC clients of ``cfnet.v1.StereoDepthService``: :class:`AsyncStereoClient` (grpc.aio) and
-:class:`StereoClient` (blocking), with the message limits and keepalive robots need."""
+:class:`StereoClient` (blocking), with TLS/mTLS, per-call balancing over replicas, retries of
+UNAVAILABLE, and the message limits and keepalive robots need.
+
+A target is ``host:port``, ``dns:///name:port`` (every address the name resolves to, e.g. the
+pods behind a headless Kubernetes Service) or ``ipv4:10.0.0.1:50051,10.0.0.2:50051``; with the
+``round_robin`` policy each call goes to the next ready address.
+"""
 
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import AsyncIterable, AsyncIterator, Iterable, Iterator, Sequence
 from typing import Any
 
 import grpc
 
+from service.client.tls import TlsConfig, client_certificate_error, handshake_error
 from service.client.types import Frame, StereoClientError, StereoResult
 from service.grpc_messages import image_message, map_array, mask_array
 from service.stubs import SERVICE_NAME, pb
 
 DEFAULT_MAX_MESSAGE_BYTES = 64 * 1024 * 1024
+#: Attempts of a unary call on UNAVAILABLE (gRPC caps a retry policy at 5).
+DEFAULT_MAX_ATTEMPTS = 3
+LOAD_BALANCING_POLICIES = ("round_robin", "pick_first")
 _STATUS = {
     pb.FRAME_STATUS_OK: "ok",
     pb.FRAME_STATUS_ERROR: "error",
@@ -22,40 +33,90 @@ _STATUS = {
 _CODE_NAMES: dict[int, str] = {status.value[0]: status.name for status in grpc.StatusCode}
 
 
+def service_config(max_attempts: int = DEFAULT_MAX_ATTEMPTS, load_balancing: str = "round_robin") -> dict[str, Any]:
+    """The channel's service config: the load-balancing policy and (``max_attempts`` > 1) a retry
+    policy for UNAVAILABLE on the unary methods, with exponential back-off and jitter (gRPC waits
+    a random time up to 0.5 s, 1 s, 2 s, ... before attempt 2, 3, 4, ...). Predict is a pure
+    function of its request, so a retry on another replica is safe; a stream is never retried
+    once it started."""
+    if load_balancing not in LOAD_BALANCING_POLICIES:
+        raise ValueError(f"load_balancing must be one of {', '.join(LOAD_BALANCING_POLICIES)}, got {load_balancing!r}")
+    if max_attempts < 1:
+        raise ValueError(f"max_attempts must be >= 1, got {max_attempts}")
+    config: dict[str, Any] = {"loadBalancingConfig": [{load_balancing: {}}]}
+    if max_attempts > 1:
+        config["methodConfig"] = [
+            {
+                "name": [{"service": SERVICE_NAME, "method": m} for m in ("Predict", "GetModelInfo")],
+                "retryPolicy": {
+                    "maxAttempts": min(max_attempts, 5),
+                    "initialBackoff": "0.5s",
+                    "maxBackoff": "10s",
+                    "backoffMultiplier": 2,
+                    "retryableStatusCodes": ["UNAVAILABLE"],
+                },
+            }
+        ]
+    return config
+
+
 def channel_options(
     max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
     keepalive_time_s: float = 20.0,
     keepalive_timeout_s: float = 10.0,
-    max_attempts: int = 1,
+    max_attempts: int = DEFAULT_MAX_ATTEMPTS,
+    load_balancing: str = "round_robin",
 ) -> list[tuple[str, Any]]:
     """Channel arguments: message limits, keepalive pings that detect a dead Wi-Fi link within
-    ``keepalive_time_s + keepalive_timeout_s``, and (``max_attempts`` > 1) retries of
-    UNAVAILABLE for the unary methods."""
-    options: list[tuple[str, Any]] = [
+    ``keepalive_time_s + keepalive_timeout_s``, and the :func:`service_config` (balancing,
+    retries of UNAVAILABLE for the unary methods)."""
+    return [
         ("grpc.max_receive_message_length", max_message_bytes),
         ("grpc.max_send_message_length", max_message_bytes),
         ("grpc.keepalive_time_ms", int(keepalive_time_s * 1000)),
         ("grpc.keepalive_timeout_ms", int(keepalive_timeout_s * 1000)),
         ("grpc.keepalive_permit_without_calls", 1),
         ("grpc.http2.max_pings_without_data", 0),
+        ("grpc.enable_retries", 1),
+        # A retried call replays its request from this buffer (default 256 KiB, less than one
+        # stereo pair): with a smaller one a big request would silently not be retried.
+        ("grpc.per_rpc_retry_buffer_size", max_message_bytes),
+        ("grpc.service_config", json.dumps(service_config(max_attempts, load_balancing))),
     ]
-    if max_attempts > 1:
-        config = {
-            "methodConfig": [
-                {
-                    "name": [{"service": SERVICE_NAME, "method": m} for m in ("Predict", "GetModelInfo")],
-                    "retryPolicy": {
-                        "maxAttempts": min(max_attempts, 5),
-                        "initialBackoff": "0.5s",
-                        "maxBackoff": "10s",
-                        "backoffMultiplier": 2,
-                        "retryableStatusCodes": ["UNAVAILABLE"],
-                    },
-                }
-            ]
-        }
-        options += [("grpc.enable_retries", 1), ("grpc.service_config", json.dumps(config))]
-    return options
+
+
+def target_host(target: str) -> str:
+    """The host a gRPC target names (the first address of a list), for messages."""
+    rest = target
+    if rest.startswith("dns://"):
+        rest = rest[len("dns://") :].split("/", 1)[-1]
+    for prefix in ("dns:", "ipv4:", "ipv6:"):
+        if rest.startswith(prefix):
+            rest = rest[len(prefix) :]
+    rest = rest.split(",")[0]
+    if rest.startswith("["):
+        return rest[1 : rest.find("]")]
+    host, sep, port = rest.rpartition(":")
+    return host if sep and port.isdigit() else rest
+
+
+def _channel_setup(
+    target: str,
+    *,
+    plaintext: bool,
+    ca_file: str | os.PathLike[str] | None,
+    cert_file: str | os.PathLike[str] | None,
+    key_file: str | os.PathLike[str] | None,
+    server_name: str | None,
+    max_attempts: int,
+    load_balancing: str,
+    options: dict[str, Any],
+) -> tuple[TlsConfig | None, list[tuple[str, Any]]]:
+    tls = TlsConfig.resolve(
+        plaintext=plaintext, ca_file=ca_file, cert_file=cert_file, key_file=key_file, server_name=server_name
+    )
+    args = channel_options(max_attempts=max_attempts, load_balancing=load_balancing, **options)
+    return tls, args + (tls.grpc_options() if tls is not None else [])
 
 
 def frame_message(frame: Frame) -> Any:
@@ -111,15 +172,25 @@ def result_from_message(message: Any) -> StereoResult:
     return result
 
 
-def client_error(error: grpc.RpcError) -> StereoClientError:
-    """:class:`StereoClientError` of a failed call (status, ``cfnet-error``, ``retry-after-s``)."""
+def client_error(error: grpc.RpcError, tls: TlsConfig | None = None, target: str = "") -> StereoClientError:
+    """:class:`StereoClientError` of a failed call (status, ``cfnet-error``, ``retry-after-s``);
+    a :class:`~service.client.types.StereoTlsError` naming the cause when the TLS handshake
+    failed or the edge refused the client certificate."""
     code = error.code() if hasattr(error, "code") else None
     trailers = dict(error.trailing_metadata() or ()) if hasattr(error, "trailing_metadata") else {}
+    details = str(error.details() if hasattr(error, "details") else error)
     retry = trailers.get("retry-after-s")
+    if "cfnet-error" not in trailers:  # not an answer of the service itself: maybe TLS
+        if code == grpc.StatusCode.UNAUTHENTICATED and "certificate" in details.lower():
+            return client_certificate_error(code.name, details, tls)
+        if code == grpc.StatusCode.UNAVAILABLE and tls is not None:
+            tls_error = handshake_error(code.name, details, tls, target_host(target))
+            if tls_error is not None:
+                return tls_error
     return StereoClientError(
         code=code.name if code is not None else "UNKNOWN",
         reason=str(trailers.get("cfnet-error", "")),
-        message=str(error.details() if hasattr(error, "details") else error),
+        message=details,
         retry_after_s=float(retry) if retry else 0.0,
     )
 
@@ -155,11 +226,44 @@ def _bind(c: Any) -> tuple[Any, Any, Any, Any]:
 
 
 class AsyncStereoClient:
-    """asyncio client over one long-lived channel; use ``async with`` or :meth:`close`."""
+    """asyncio client over one long-lived channel; use ``async with`` or :meth:`close`.
 
-    def __init__(self, target: str, *, max_attempts: int = 1, **options: Any) -> None:
-        self.channel = grpc.aio.insecure_channel(target, options=channel_options(max_attempts=max_attempts, **options))
+    ``target``: ``host:port``, ``dns:///name:port`` or ``ipv4:a:p,b:p`` (see the module). TLS
+    unless ``plaintext=True``; ``ca_file``, ``cert_file`` + ``key_file`` (mutual TLS) and
+    ``server_name`` default to ``CFNET_CLIENT_CA``, ``CFNET_CLIENT_CERT``, ``CFNET_CLIENT_KEY``
+    and ``CFNET_CLIENT_SERVER_NAME`` (:mod:`service.client.tls`; a bad setting raises
+    :class:`~service.client.types.TlsConfigError` here). ``max_attempts``: attempts of a unary
+    call on UNAVAILABLE (1: no retries). ``load_balancing``: ``round_robin`` (per call over
+    every address of the target) or ``pick_first``. ``options``: :func:`channel_options`
+    (``max_message_bytes``, ``keepalive_time_s``, ``keepalive_timeout_s``).
+    """
+
+    def __init__(
+        self,
+        target: str,
+        *,
+        plaintext: bool = False,
+        ca_file: str | os.PathLike[str] | None = None,
+        cert_file: str | os.PathLike[str] | None = None,
+        key_file: str | os.PathLike[str] | None = None,
+        server_name: str | None = None,
+        max_attempts: int = DEFAULT_MAX_ATTEMPTS,
+        load_balancing: str = "round_robin",
+        **options: Any,
+    ) -> None:
+        self.target = target
+        self.tls, args = _channel_setup(
+            target, plaintext=plaintext, ca_file=ca_file, cert_file=cert_file, key_file=key_file,
+            server_name=server_name, max_attempts=max_attempts, load_balancing=load_balancing, options=options,
+        )  # fmt: skip
+        if self.tls is None:
+            self.channel = grpc.aio.insecure_channel(target, options=args)
+        else:
+            self.channel = grpc.aio.secure_channel(target, self.tls.grpc_credentials(), options=args)
         self._predict, self._sequence, self._stream, self._model = _bind(self.channel)
+
+    def _error(self, exc: grpc.RpcError) -> StereoClientError:
+        return client_error(exc, self.tls, self.target)
 
     async def __aenter__(self) -> AsyncStereoClient:
         return self
@@ -179,7 +283,7 @@ class AsyncStereoClient:
                 pb.PredictRequest(frame=frame_message(frame)), timeout=timeout, metadata=_call_metadata(request_id)
             )
         except grpc.RpcError as exc:
-            raise client_error(exc) from exc
+            raise self._error(exc) from exc
         return result_from_message(response.result)
 
     async def predict_sequence(
@@ -194,7 +298,7 @@ class AsyncStereoClient:
         try:
             response = await self._sequence(requests(), timeout=timeout)
         except grpc.RpcError as exc:
-            raise client_error(exc) from exc
+            raise self._error(exc) from exc
         return [result_from_message(r) for r in response.results]
 
     async def stream_predict(
@@ -212,7 +316,7 @@ class AsyncStereoClient:
             async for response in call:
                 yield result_from_message(response.result)
         except grpc.RpcError as exc:
-            raise client_error(exc) from exc
+            raise self._error(exc) from exc
         finally:
             call.cancel()
 
@@ -221,16 +325,49 @@ class AsyncStereoClient:
         try:
             response = await self._model(pb.GetModelInfoRequest(), timeout=timeout)
         except grpc.RpcError as exc:
-            raise client_error(exc) from exc
+            raise self._error(exc) from exc
         return _metadata(response)
 
 
 class StereoClient:
-    """Blocking client over one long-lived channel; use ``with`` or :meth:`close`."""
+    """Blocking client over one long-lived channel; use ``with`` or :meth:`close`.
 
-    def __init__(self, target: str, *, max_attempts: int = 1, **options: Any) -> None:
-        self.channel = grpc.insecure_channel(target, options=channel_options(max_attempts=max_attempts, **options))
+    ``target``: ``host:port``, ``dns:///name:port`` or ``ipv4:a:p,b:p`` (see the module). TLS
+    unless ``plaintext=True``; ``ca_file``, ``cert_file`` + ``key_file`` (mutual TLS) and
+    ``server_name`` default to ``CFNET_CLIENT_CA``, ``CFNET_CLIENT_CERT``, ``CFNET_CLIENT_KEY``
+    and ``CFNET_CLIENT_SERVER_NAME`` (:mod:`service.client.tls`; a bad setting raises
+    :class:`~service.client.types.TlsConfigError` here). ``max_attempts``: attempts of a unary
+    call on UNAVAILABLE (1: no retries). ``load_balancing``: ``round_robin`` (per call over
+    every address of the target) or ``pick_first``. ``options``: :func:`channel_options`
+    (``max_message_bytes``, ``keepalive_time_s``, ``keepalive_timeout_s``).
+    """
+
+    def __init__(
+        self,
+        target: str,
+        *,
+        plaintext: bool = False,
+        ca_file: str | os.PathLike[str] | None = None,
+        cert_file: str | os.PathLike[str] | None = None,
+        key_file: str | os.PathLike[str] | None = None,
+        server_name: str | None = None,
+        max_attempts: int = DEFAULT_MAX_ATTEMPTS,
+        load_balancing: str = "round_robin",
+        **options: Any,
+    ) -> None:
+        self.target = target
+        self.tls, args = _channel_setup(
+            target, plaintext=plaintext, ca_file=ca_file, cert_file=cert_file, key_file=key_file,
+            server_name=server_name, max_attempts=max_attempts, load_balancing=load_balancing, options=options,
+        )  # fmt: skip
+        if self.tls is None:
+            self.channel = grpc.insecure_channel(target, options=args)
+        else:
+            self.channel = grpc.secure_channel(target, self.tls.grpc_credentials(), options=args)
         self._predict, self._sequence, self._stream, self._model = _bind(self.channel)
+
+    def _error(self, exc: grpc.RpcError) -> StereoClientError:
+        return client_error(exc, self.tls, self.target)
 
     def __enter__(self) -> StereoClient:
         return self
@@ -247,7 +384,7 @@ class StereoClient:
                 pb.PredictRequest(frame=frame_message(frame)), timeout=timeout, metadata=_call_metadata(request_id)
             )
         except grpc.RpcError as exc:
-            raise client_error(exc) from exc
+            raise self._error(exc) from exc
         return result_from_message(response.result)
 
     def predict_sequence(self, frames: Iterable[Frame], *, timeout: float | None = None) -> list[StereoResult]:
@@ -255,7 +392,7 @@ class StereoClient:
         try:
             response = self._sequence(requests, timeout=timeout)
         except grpc.RpcError as exc:
-            raise client_error(exc) from exc
+            raise self._error(exc) from exc
         return [result_from_message(r) for r in response.results]
 
     def stream_predict(self, frames: Iterable[Frame], *, timeout: float | None = None) -> Iterator[StereoResult]:
@@ -271,7 +408,7 @@ class StereoClient:
             for response in call:
                 yield result_from_message(response.result)
         except grpc.RpcError as exc:
-            raise client_error(exc) from exc
+            raise self._error(exc) from exc
         finally:
             call.cancel()
 
@@ -279,7 +416,7 @@ class StereoClient:
         try:
             response = self._model(pb.GetModelInfoRequest(), timeout=timeout)
         except grpc.RpcError as exc:
-            raise client_error(exc) from exc
+            raise self._error(exc) from exc
         return _metadata(response)
 
 

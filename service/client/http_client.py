@@ -1,13 +1,20 @@
-"""HTTP clients of ``POST /disparity`` returning the same :class:`StereoResult` as the gRPC ones."""
+"""HTTP clients of ``POST /disparity`` returning the same :class:`StereoResult` as the gRPC ones.
+
+The URL's scheme decides: ``https://`` speaks TLS (the settings of :mod:`service.client.tls`,
+with their ``CFNET_CLIENT_*`` defaults), ``http://`` plaintext.
+"""
 
 from __future__ import annotations
 
 import io
+import os
 from typing import Any
+from urllib.parse import urlsplit
 
 import httpx
 import numpy as np
 
+from service.client.tls import TlsConfig, client_certificate_error, ssl_exception_error
 from service.client.types import Frame, ImageInput, StereoClientError, StereoResult
 
 
@@ -36,19 +43,33 @@ def _form(frame: Frame) -> tuple[dict[str, tuple[str, bytes, str]], dict[str, st
     return files, data
 
 
-def _result(frame: Frame, response: httpx.Response) -> StereoResult:
+def _error_body(response: httpx.Response) -> dict[str, Any]:
+    try:
+        body = response.json()
+    except ValueError:
+        body = None
+    return body if isinstance(body, dict) else {"error": "", "detail": response.text[:200]}
+
+
+def _status_error(response: httpx.Response, tls: TlsConfig | None) -> StereoClientError:
+    """The error of a non-2xx answer: the service's (or the edge's) ``{error, detail}``."""
+    body = _error_body(response)
+    code = f"HTTP {response.status_code}"
+    reason, detail = str(body.get("error", "")), str(body.get("detail", ""))
+    # The repository's edge answers 403 {"error": "client_certificate_required"}; a stock nginx
+    # answers 400 "No required SSL certificate was sent" / "The SSL certificate error".
+    refused = reason.startswith("client_certificate") or (
+        response.status_code == 400 and "ssl certificate" in response.text.lower()
+    )
+    if response.status_code in (400, 403) and refused:
+        return client_certificate_error(code, f"{reason}: {detail}" if reason else detail, tls)
+    retry = response.headers.get("retry-after")
+    return StereoClientError(code=code, reason=reason, message=detail, retry_after_s=float(retry) if retry else 0.0)
+
+
+def _result(frame: Frame, response: httpx.Response, tls: TlsConfig | None) -> StereoResult:
     if response.status_code != 200:
-        try:
-            body = response.json()
-        except ValueError:
-            body = {"error": "", "detail": response.text[:200]}
-        retry = response.headers.get("retry-after")
-        raise StereoClientError(
-            code=f"HTTP {response.status_code}",
-            reason=str(body.get("error", "")),
-            message=str(body.get("detail", "")),
-            retry_after_s=float(retry) if retry else 0.0,
-        )
+        raise _status_error(response, tls)
     with np.load(io.BytesIO(response.content)) as npz:
         arrays = {k: npz[k] for k in npz.files}
     h = response.headers
@@ -78,11 +99,68 @@ def _result(frame: Frame, response: httpx.Response) -> StereoResult:
     )
 
 
-class HttpStereoClient:
-    """Blocking HTTP client (httpx); ``url`` like ``http://127.0.0.1:8080``."""
+class _Base:
+    """What both HTTP clients share: the URL, TLS, and how a transport failure is reported."""
 
-    def __init__(self, url: str, *, timeout_s: float = 120.0) -> None:
-        self.client = httpx.Client(base_url=url, timeout=timeout_s)
+    def __init__(
+        self,
+        url: str,
+        *,
+        ca_file: str | os.PathLike[str] | None,
+        cert_file: str | os.PathLike[str] | None,
+        key_file: str | os.PathLike[str] | None,
+        server_name: str | None,
+    ) -> None:
+        parts = urlsplit(url)
+        if parts.scheme not in ("http", "https") or not parts.hostname:
+            raise ValueError(f"the URL must be http://HOST[:PORT] or https://HOST[:PORT], got {url!r}")
+        self.url = url
+        self.host = parts.hostname
+        self.tls = TlsConfig.resolve(
+            plaintext=parts.scheme == "http",
+            ca_file=ca_file,
+            cert_file=cert_file,
+            key_file=key_file,
+            server_name=server_name,
+        )
+        self.verify: Any = self.tls.ssl_context() if self.tls is not None else True
+        #: httpcore's SNI and certificate name override, per request.
+        self.extensions = {"sni_hostname": self.tls.server_name} if self.tls and self.tls.server_name else None
+
+    def _transport_error(self, exc: httpx.TransportError) -> StereoClientError:
+        tls_error = ssl_exception_error(exc, self.tls, self.host) if self.tls is not None else None
+        if tls_error is not None:
+            return tls_error
+        code = "TIMEOUT" if isinstance(exc, httpx.TimeoutException) else "UNAVAILABLE"
+        return StereoClientError(code, type(exc).__name__, f"{self.url}: {exc}")
+
+    def _info(self, response: httpx.Response) -> dict[str, Any]:
+        if response.status_code != 200:
+            raise _status_error(response, self.tls)
+        return dict(response.json())
+
+
+class HttpStereoClient(_Base):
+    """Blocking HTTP client (httpx); ``url`` like ``https://edge.example:8443`` or ``http://127.0.0.1:8080``.
+
+    ``ca_file``, ``cert_file`` + ``key_file`` (mutual TLS) and ``server_name`` are the TLS
+    settings of an https:// URL, defaulting to ``CFNET_CLIENT_*`` (:mod:`service.client.tls`).
+    Failures raise :class:`StereoClientError` (a :class:`~service.client.types.StereoTlsError`
+    for TLS); ``timeout_s`` bounds each request.
+    """
+
+    def __init__(
+        self,
+        url: str,
+        *,
+        ca_file: str | os.PathLike[str] | None = None,
+        cert_file: str | os.PathLike[str] | None = None,
+        key_file: str | os.PathLike[str] | None = None,
+        server_name: str | None = None,
+        timeout_s: float = 120.0,
+    ) -> None:
+        super().__init__(url, ca_file=ca_file, cert_file=cert_file, key_file=key_file, server_name=server_name)
+        self.client = httpx.Client(base_url=url, timeout=timeout_s, verify=self.verify)
 
     def __enter__(self) -> HttpStereoClient:
         return self
@@ -95,19 +173,35 @@ class HttpStereoClient:
 
     def predict(self, frame: Frame) -> StereoResult:
         files, data = _form(frame)
-        return _result(frame, self.client.post("/disparity", files=files, data=data))
+        try:
+            response = self.client.post("/disparity", files=files, data=data, extensions=self.extensions)
+        except httpx.TransportError as exc:
+            raise self._transport_error(exc) from exc
+        return _result(frame, response, self.tls)
 
     def model_info(self) -> dict[str, Any]:
-        response = self.client.get("/v1/model")
-        response.raise_for_status()
-        return dict(response.json())
+        try:
+            response = self.client.get("/v1/model", extensions=self.extensions)
+        except httpx.TransportError as exc:
+            raise self._transport_error(exc) from exc
+        return self._info(response)
 
 
-class AsyncHttpStereoClient:
-    """asyncio HTTP client (httpx)."""
+class AsyncHttpStereoClient(_Base):
+    """asyncio HTTP client (httpx); the arguments of :class:`HttpStereoClient`."""
 
-    def __init__(self, url: str, *, timeout_s: float = 120.0) -> None:
-        self.client = httpx.AsyncClient(base_url=url, timeout=timeout_s)
+    def __init__(
+        self,
+        url: str,
+        *,
+        ca_file: str | os.PathLike[str] | None = None,
+        cert_file: str | os.PathLike[str] | None = None,
+        key_file: str | os.PathLike[str] | None = None,
+        server_name: str | None = None,
+        timeout_s: float = 120.0,
+    ) -> None:
+        super().__init__(url, ca_file=ca_file, cert_file=cert_file, key_file=key_file, server_name=server_name)
+        self.client = httpx.AsyncClient(base_url=url, timeout=timeout_s, verify=self.verify)
 
     async def __aenter__(self) -> AsyncHttpStereoClient:
         return self
@@ -120,9 +214,15 @@ class AsyncHttpStereoClient:
 
     async def predict(self, frame: Frame) -> StereoResult:
         files, data = _form(frame)
-        return _result(frame, await self.client.post("/disparity", files=files, data=data))
+        try:
+            response = await self.client.post("/disparity", files=files, data=data, extensions=self.extensions)
+        except httpx.TransportError as exc:
+            raise self._transport_error(exc) from exc
+        return _result(frame, response, self.tls)
 
     async def model_info(self) -> dict[str, Any]:
-        response = await self.client.get("/v1/model")
-        response.raise_for_status()
-        return dict(response.json())
+        try:
+            response = await self.client.get("/v1/model", extensions=self.extensions)
+        except httpx.TransportError as exc:
+            raise self._transport_error(exc) from exc
+        return self._info(response)

@@ -68,3 +68,35 @@ class StereoClientError(Exception):
         self.reason = reason
         self.message = message
         self.retry_after_s = retry_after_s
+
+
+class StereoTlsError(StereoClientError):
+    """The TLS connection, or the edge's check of the client certificate, failed.
+
+    ``reason`` names the cause (one of :data:`TLS_REASONS`); ``code`` is the gRPC status name
+    (``UNAVAILABLE`` for a failed handshake, ``UNAUTHENTICATED`` for a refused client
+    certificate) or ``HTTP 403`` / ``TLS`` over HTTP.
+    """
+
+
+#: The ``reason`` values of :class:`StereoTlsError`.
+TLS_REASONS = (
+    "unknown_ca",
+    "hostname_mismatch",
+    "server_certificate_expired",
+    "server_certificate_not_yet_valid",
+    "server_certificate_rejected",
+    "not_tls",
+    "client_certificate_required",
+    "client_certificate_expired",
+    "client_certificate_not_yet_valid",
+    "client_certificate_rejected",
+    "tls_handshake_failed",
+)
+
+
+class TlsConfigError(StereoClientError, ValueError):
+    """The TLS settings cannot work (raised when a client is made, before any connection)."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__("TLS_CONFIG", "tls_config", message)

@@ -90,7 +90,7 @@ def check_maps(result: Any, marker_id: int) -> None:
 
 
 async def test_stream_answers_every_frame_in_order_in_batches(server: ServiceProcess) -> None:
-    async with AsyncStereoClient(server.grpc_target) as client:
+    async with AsyncStereoClient(server.grpc_target, plaintext=True) as client:
         results = [r async for r in client.stream_predict([frame(i) for i in range(1, 9)])]
     assert [r.frame_id for r in results] == [f"f{i}" for i in range(1, 9)]
     assert [r.index for r in results] == list(range(8))
@@ -107,7 +107,7 @@ async def test_sequence_batches_as_frames_arrive(server: ServiceProcess) -> None
         await asyncio.sleep(1.5)  # the first frames have run long before the stream ends
         yield frame(16)
 
-    async with AsyncStereoClient(server.grpc_target) as client:
+    async with AsyncStereoClient(server.grpc_target, plaintext=True) as client:
         started = time.monotonic()
         results = await client.predict_sequence(frames())
         elapsed = time.monotonic() - started
@@ -130,7 +130,7 @@ async def test_a_bad_frame_is_answered_and_the_stream_goes_on(server: ServicePro
         Frame(left, right, frame_id="timeout", timeout_s=1e9),
     ]
     frames = [frame(21), *bad, frame(22)]
-    async with AsyncStereoClient(server.grpc_target) as client:
+    async with AsyncStereoClient(server.grpc_target, plaintext=True) as client:
         results = [r async for r in client.stream_predict(frames)]
     assert [r.frame_id for r in results] == [f.frame_id for f in frames]
     check_maps(results[0], 21)
@@ -179,13 +179,13 @@ async def test_unary_garbage_oversize_and_missing(server: ServiceProcess) -> Non
         with pytest.raises(grpc.aio.AioRpcError) as info:
             await predict(request.SerializeToString())
         assert info.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
-    async with AsyncStereoClient(server.grpc_target) as client:
+    async with AsyncStereoClient(server.grpc_target, plaintext=True) as client:
         check_maps(await client.predict(frame(24)), 24)
 
 
 async def test_skip_policy_skips_only_when_outpaced(server: ServiceProcess) -> None:
     before = server.metrics()
-    async with AsyncStereoClient(server.grpc_target) as client:
+    async with AsyncStereoClient(server.grpc_target, plaintext=True) as client:
         fast = [r async for r in client.stream_predict([frame(i, skip_stale=True) for i in range(30, 46)])]
         assert [r.index for r in fast] == list(range(16))
         skipped = [r for r in fast if r.status == "skipped"]
@@ -218,7 +218,7 @@ async def test_skip_policy_skips_only_when_outpaced(server: ServiceProcess) -> N
 
 async def test_deadlines_drop_queued_frames_before_the_model(server: ServiceProcess) -> None:
     before = server.metrics()
-    async with AsyncStereoClient(server.grpc_target) as client:
+    async with AsyncStereoClient(server.grpc_target, plaintext=True) as client:
         busy = asyncio.ensure_future(client.predict(frame(60)))
         await asyncio.sleep(0.2)  # frame 60 is in the worker now
         # Both expire while queued behind frame 60: the frame's timeout_s and the call's own gRPC deadline.
@@ -236,7 +236,7 @@ async def test_deadlines_drop_queued_frames_before_the_model(server: ServiceProc
 
 
 async def test_cancelled_call_frees_its_queued_frames(server: ServiceProcess) -> None:
-    async with AsyncStereoClient(server.grpc_target) as client:
+    async with AsyncStereoClient(server.grpc_target, plaintext=True) as client:
         busy = asyncio.ensure_future(client.predict(frame(70)))
         await asyncio.sleep(0.2)
 
@@ -257,7 +257,7 @@ async def test_cancelled_call_frees_its_queued_frames(server: ServiceProcess) ->
 
 
 async def test_overload_gets_resource_exhausted_with_retry_hint(server: ServiceProcess) -> None:
-    async with AsyncStereoClient(server.grpc_target) as client:
+    async with AsyncStereoClient(server.grpc_target, plaintext=True) as client:
         outcomes = await asyncio.gather(*(client.predict(frame(80 + i)) for i in range(20)), return_exceptions=True)
         errors = [o for o in outcomes if isinstance(o, BaseException)]
         assert errors and len(errors) < 20
@@ -268,7 +268,7 @@ async def test_overload_gets_resource_exhausted_with_retry_hint(server: ServiceP
 
 
 async def test_model_info_matches_http(server: ServiceProcess) -> None:
-    async with AsyncStereoClient(server.grpc_target) as client:
+    async with AsyncStereoClient(server.grpc_target, plaintext=True) as client:
         info = await client.model_info()
     http = server.client.get("/v1/model").json()
     assert set(http) - {"checkpoint", "warning"} <= set(info), set(http) - set(info)
@@ -291,7 +291,9 @@ async def _health(channel: grpc.aio.Channel) -> int:
 async def test_killed_worker_gives_unavailable_health_follows_restart(server: ServiceProcess) -> None:
     serving, not_serving = health_pb2.HealthCheckResponse.SERVING, health_pb2.HealthCheckResponse.NOT_SERVING
     (old_pid,) = server.worker_pids()
-    async with AsyncStereoClient(server.grpc_target) as client, grpc.aio.insecure_channel(server.grpc_target) as ch:
+    # max_attempts=1: this test watches the UNAVAILABLE answers themselves, which a retry would hide
+    client = AsyncStereoClient(server.grpc_target, plaintext=True, max_attempts=1)
+    async with client, grpc.aio.insecure_channel(server.grpc_target) as ch:
         assert await _health(ch) == serving
         job = asyncio.ensure_future(client.predict(frame(90)))
         await asyncio.sleep(0.25)
@@ -315,7 +317,7 @@ async def test_sigterm_finishes_in_flight_calls_then_ends_streams(tmp_path: Path
     proc = fake_server(tmp_path, fake_delay_s="0.5")
     try:
         proc.wait_ready()
-        async with AsyncStereoClient(proc.grpc_target) as client:
+        async with AsyncStereoClient(proc.grpc_target, plaintext=True) as client:
             keep_open = asyncio.Event()
 
             async def frames() -> AsyncIterator[Frame]:

@@ -35,7 +35,7 @@ def predictor() -> Any:
 def test_predict_is_bit_equal_to_the_predictor_and_to_http(server: ServiceProcess, predictor: Any) -> None:
     left, right = random_pair(64, 128, seed=1)
     files = pair_files(left, right)
-    with StereoClient(server.grpc_target) as client:
+    with StereoClient(server.grpc_target, plaintext=True) as client:
         result = client.predict(
             Frame(files["left"][1], files["right"][1], frame_id="p1", focal_px=720.0, baseline_m=0.54),
             request_id="grpc-test-1",
@@ -64,7 +64,7 @@ def test_sequence_batches_and_matches_the_predictor(server: ServiceProcess, pred
     pairs = [random_pair(64, 128, seed=10 + i) for i in range(4)]
     frames = [Frame(lft, rgt, frame_id=str(i), max_uncertainty=2.0) for i, (lft, rgt) in enumerate(pairs)]
     before = server.metrics()
-    with StereoClient(server.grpc_target) as client:
+    with StereoClient(server.grpc_target, plaintext=True) as client:
         results = client.predict_sequence(frames)
     assert [r.frame_id for r in results] == ["0", "1", "2", "3"] and all(r.ok for r in results)
     assert max(r.metadata["batch_size"] for r in results) > 1
