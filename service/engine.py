@@ -5,6 +5,12 @@
 the answer is an :class:`EngineResult` or a :class:`ServiceError`. The HTTP app (and the gRPC
 server) are thin adapters over this API. Create, start and use the engine inside the
 running event loop.
+
+Draining: a transport takes an :class:`Admission` (``engine.admit()``) the moment it starts
+receiving a request, before the body is read or decoded, and passes it to ``infer``. Once
+:meth:`Engine.begin_drain` ran, readiness is off and ``admit()`` refuses, but every request
+admitted before still runs to its answer: "accepted" means the server began to receive it,
+not that it got as far as the queue.
 """
 
 from __future__ import annotations
@@ -72,6 +78,36 @@ class EngineResult:
     worker_index: int
 
 
+class Admission:
+    """One request the engine accepted, from the moment its transport began to receive it.
+
+    Taken with ``engine.admit()`` before the request's body is read or decoded and released
+    (idempotently) when its answer has been sent or it failed; ``with`` releases it too. A request
+    admitted before a drain runs to the end even though the engine refuses new ones by then.
+    """
+
+    __slots__ = ("_on_release", "_open")
+
+    def __init__(self, on_release: Callable[[], None]) -> None:
+        self._on_release = on_release
+        self._open = True
+
+    @property
+    def open(self) -> bool:
+        return self._open
+
+    def release(self) -> None:
+        if self._open:
+            self._open = False
+            self._on_release()
+
+    def __enter__(self) -> Admission:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
+
+
 class InferenceEngine(Protocol):
     """What a front-end needs of the engine (the real :class:`Engine` or a test fake)."""
 
@@ -81,6 +117,8 @@ class InferenceEngine(Protocol):
     @property
     def draining(self) -> bool: ...
 
+    def admit(self) -> Admission: ...
+
     async def infer(
         self,
         left: np.ndarray,
@@ -88,6 +126,7 @@ class InferenceEngine(Protocol):
         options: InferenceOptions,
         deadline: float,
         request_id: str = "",
+        admission: Admission | None = None,
     ) -> EngineResult: ...
 
     def model_info(self) -> dict[str, Any]: ...
@@ -129,6 +168,8 @@ class Engine:
         self._on_fatal = on_fatal
         self._batch_ids = itertools.count(1)
         self._draining = False
+        #: Requests admitted and not yet released (see :class:`Admission`).
+        self._admitted = 0
         self._started = False
         self._closed = False
         self.workers: list[WorkerHandle] = []
@@ -225,12 +266,32 @@ class Engine:
             except Exception:
                 logger.exception("engine listener %r failed", callback)
 
+    def admit(self) -> Admission:
+        """Accept one request now, before its body is read (see :class:`Admission`).
+
+        Raises :class:`DrainingError` once draining began.
+        """
+        if self._draining:
+            raise DrainingError("the service is shutting down and accepts no new requests")
+        self._admitted += 1
+        return Admission(self._release)
+
+    def _release(self) -> None:
+        self._admitted -= 1
+
+    @property
+    def admitted(self) -> int:
+        """Requests admitted and not yet answered (receiving, decoding, queued or running)."""
+        return self._admitted
+
     def begin_drain(self) -> None:
-        """Stop accepting requests (readiness off); queued ones still run, without waiting windows."""
+        """Refuse new requests (readiness off); admitted and queued ones still run, without waiting windows."""
         if self._draining:
             return
         self._draining = True
-        logger.info("draining: refusing new requests, finishing %d queued", self.queue_depth)
+        logger.info(
+            "draining: refusing new requests, finishing %d accepted (%d queued)", self._admitted, self.queue_depth
+        )
         if self._queue is not None:
             self._queue.flush = True
             self._queue.wake()
@@ -245,15 +306,18 @@ class Engine:
         return len(self._batch_tasks)
 
     async def shutdown(self, grace_s: float | None = None) -> None:
-        """Drain: finish queued and running batches (at most ``grace_s``), then stop the workers."""
+        """Drain: finish admitted requests, queued and running batches (at most ``grace_s``), then stop
+        the workers."""
         if self._closed:
             return
         self._closed = True
         self.begin_drain()
         grace = self.settings.shutdown_grace_s if grace_s is None else grace_s
         end = time.monotonic() + grace
-        while (self.queue_depth or self._batch_tasks) and time.monotonic() < end:
+        while (self._admitted or self.queue_depth or self._batch_tasks) and time.monotonic() < end:
             await asyncio.sleep(0.02)
+        if self._admitted:
+            logger.warning("shutdown: %d accepted request(s) did not finish within %.0f s", self._admitted, grace)
         if self._dispatcher is not None:
             self._dispatcher.cancel()
             await asyncio.gather(self._dispatcher, return_exceptions=True)
@@ -384,16 +448,19 @@ class Engine:
         options: InferenceOptions,
         deadline: float,
         request_id: str = "",
+        admission: Admission | None = None,
     ) -> EngineResult:
         """Disparity and uncertainty of one decoded pair (H x W x 3 uint8 each).
 
-        ``deadline`` is an absolute ``time.monotonic()``. Raises :class:`DrainingError` or
+        ``deadline`` is an absolute ``time.monotonic()``. ``admission``, taken with :meth:`admit`
+        when the transport began to receive the request, lets it run while the engine drains;
+        without one the request is refused once draining began. Raises :class:`DrainingError` or
         :class:`NoWorkerReadyError` (503), :class:`OverloadedError` (429), :class:`DeadlineExceededError`
         (504), :class:`WorkerCrashedError` (503) or :class:`InferenceFailedError` (500).
         """
         if self._queue is None:
             raise NoWorkerReadyError("the engine has not started")
-        if self._draining:
+        if self._draining and (admission is None or not admission.open):
             raise DrainingError("the service is shutting down and accepts no new requests")
         if not any(w.ready for w in self.workers):
             raise NoWorkerReadyError("no worker is ready yet (loading or restarting); retry shortly")

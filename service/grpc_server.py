@@ -14,12 +14,19 @@ the stream goes on. Health (``grpc.health.v1``) follows the engine's readiness t
 listener; draining turns it NOT_SERVING for good, ends the bidirectional streams after their
 received frames are answered (UNAVAILABLE, so robots reconnect elsewhere) and stops the server
 within the grace period.
+
+An inference call is admitted by the engine (:class:`service.engine.Admission`) when it arrives,
+before its first message is read: a server interceptor takes the admission in the call's own
+task, so a Predict whose message is still arriving, or a PredictSequence still sending frames,
+when the drain begins is answered in full, and a call that arrives after it gets
+UNAVAILABLE/``draining``.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import contextvars
 import itertools
 import logging
 import math
@@ -35,7 +42,7 @@ from google.protobuf.message import DecodeError
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
-from service.engine import RANDOM_WEIGHTS_WARNING, EngineResult, ListenableEngine
+from service.engine import RANDOM_WEIGHTS_WARNING, Admission, EngineResult, ListenableEngine
 from service.errors import (
     DeadlineExceededError,
     DrainingError,
@@ -56,6 +63,13 @@ access_logger = logging.getLogger("service.access")
 TRANSPORT = "grpc"
 #: Room kept in a PredictSequence response for its framing beyond the results' own sizes.
 _RESPONSE_SLACK_BYTES = 4096
+#: The methods that run the model, admitted by the engine on arrival (GetModelInfo is not).
+INFERENCE_METHODS = ("Predict", "PredictSequence", "StreamPredict")
+#: What :class:`_AdmitOnArrival` decided for the call of the current task: its admission, or the
+#: refusal to raise once the handler runs.
+_ARRIVAL: contextvars.ContextVar[Admission | ServiceError | None] = contextvars.ContextVar(
+    "cfnet_grpc_arrival", default=None
+)
 
 
 def status_code(error: ServiceError) -> grpc.StatusCode:
@@ -78,15 +92,50 @@ def server_options(settings: Settings) -> list[tuple[str, int]]:
     ]
 
 
+class _AdmitOnArrival(grpc.aio.ServerInterceptor):
+    """Admits each inference call the moment it arrives, before its request message is read.
+
+    grpc.aio runs the interceptors and then the handler in one task per call (so a context
+    variable carries the admission to the handler), and a unary handler only starts once its
+    whole message has arrived. The admission is released when that task ends, whatever happened
+    to the call (the handler releases it earlier when it returns).
+    """
+
+    def __init__(self, engine: ListenableEngine) -> None:
+        self._engine = engine
+        self._methods = frozenset(f"/{SERVICE_NAME}/{name}" for name in INFERENCE_METHODS)
+
+    async def intercept_service(
+        self,
+        continuation: Callable[[grpc.HandlerCallDetails], Awaitable[grpc.RpcMethodHandler]],
+        handler_call_details: grpc.HandlerCallDetails,
+    ) -> grpc.RpcMethodHandler:
+        if handler_call_details.method in self._methods:
+            task = asyncio.current_task()
+            try:
+                admission = self._engine.admit()
+            except DrainingError as error:
+                _ARRIVAL.set(error)
+            else:
+                if task is None:  # pragma: no cover - grpc.aio always runs calls in a task
+                    admission.release()
+                else:
+                    task.add_done_callback(lambda _task: admission.release())
+                    _ARRIVAL.set(admission)
+        return await continuation(handler_call_details)
+
+
 @dataclass
 class _Call:
-    """One RPC: its method, request id, start and (monotonic) deadline."""
+    """One RPC: its method, request id, start and (monotonic) deadline, and its admission."""
 
     method: str
     request_id: str
     started: float
     deadline: float | None
     frames: int = 0
+    admission: Admission | None = None
+    closed: bool = False
 
 
 @dataclass(eq=False)
@@ -116,7 +165,7 @@ class GrpcFrontEnd:
         self.settings = settings
         self.port = 0
         self._pool = ThreadPoolExecutor(max_workers=settings.decode_threads, thread_name_prefix="cfnet-grpc-codec")
-        self._server = grpc.aio.server(options=server_options(settings))
+        self._server = grpc.aio.server(options=server_options(settings), interceptors=(_AdmitOnArrival(engine),))
         self.health = health.aio.HealthServicer()
         self._health_dirty = asyncio.Event()
         self._drain = asyncio.Event()
@@ -234,7 +283,22 @@ class GrpcFrontEnd:
         deadline = None if remaining is None else started + max(0.0, float(remaining))
         return _Call(method=method, request_id=request_id, started=started, deadline=deadline)
 
+    def _admit(self, call: _Call) -> None:
+        """Give an inference call the admission its arrival took; raise the refusal if there was one."""
+        arrival = _ARRIVAL.get()
+        _ARRIVAL.set(None)
+        if isinstance(arrival, ServiceError):
+            raise arrival
+        # No arrival (the interceptor did not run for this task): admit now.
+        call.admission = arrival if arrival is not None else self.engine.admit()
+
     def _close(self, call: _Call, status: str) -> None:
+        """Release the call's admission, count it and write its access-log line (once)."""
+        if call.closed:
+            return
+        call.closed = True
+        if call.admission is not None:
+            call.admission.release()
         elapsed = time.monotonic() - call.started
         self.metrics.request_duration.labels(TRANSPORT, call.method, status).observe(elapsed)
         self.metrics.requests.labels(TRANSPORT, call.method, status).inc()
@@ -270,12 +334,15 @@ class GrpcFrontEnd:
             call = self._open(method, context)
             status = "UNKNOWN"
             try:
+                if method in INFERENCE_METHODS:
+                    self._admit(call)
                 await context.send_initial_metadata((("x-request-id", call.request_id),))
                 response = await body(request, context, call)
                 status = "OK"
                 return response
             except ServiceError as error:
                 status = error.grpc_code
+                self._close(call, status)  # before abort sends the status: metrics match what clients saw
                 await self._abort(context, error)
             except asyncio.CancelledError:
                 status = "CANCELLED"
@@ -286,6 +353,7 @@ class GrpcFrontEnd:
             except Exception as exc:
                 status = "INTERNAL"
                 logger.exception("gRPC %s %s: unexpected error", method, call.request_id)
+                self._close(call, status)
                 await context.abort(grpc.StatusCode.INTERNAL, f"internal error ({type(exc).__name__})")
                 raise  # pragma: no cover - abort raises
             finally:
@@ -300,12 +368,15 @@ class GrpcFrontEnd:
             call = self._open(method, context)
             status = "UNKNOWN"
             try:
+                if method in INFERENCE_METHODS:
+                    self._admit(call)
                 await context.send_initial_metadata((("x-request-id", call.request_id),))
                 async for response in body(requests, context, call):
                     yield response
                 status = "OK"
             except ServiceError as error:
                 status = error.grpc_code
+                self._close(call, status)  # before abort sends the status: metrics match what clients saw
                 await self._abort(context, error)
             except (asyncio.CancelledError, GeneratorExit):
                 status = "CANCELLED"
@@ -316,6 +387,7 @@ class GrpcFrontEnd:
             except Exception as exc:
                 status = "INTERNAL"
                 logger.exception("gRPC %s %s: unexpected error", method, call.request_id)
+                self._close(call, status)
                 await context.abort(grpc.StatusCode.INTERNAL, f"internal error ({type(exc).__name__})")
                 raise  # pragma: no cover - abort raises
             finally:
@@ -363,7 +435,7 @@ class GrpcFrontEnd:
             if time.monotonic() >= deadline:
                 self.metrics.deadline_expired.inc()
                 raise DeadlineExceededError("the deadline passed while the frame waited in its stream or decoded")
-            result = await self.engine.infer(left, right, options, deadline, request_id)
+            result = await self.engine.infer(left, right, options, deadline, request_id, call.admission)
             fields.update(
                 batch_size=result.batch_size,
                 queue_wait_s=round(result.queue_wait_s, 4),

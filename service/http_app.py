@@ -1,8 +1,10 @@
 """The HTTP front-end: a thin FastAPI adapter over the engine.
 
-``POST /disparity`` decodes the multipart pair in a sized thread pool, validates the
-parameters, awaits ``engine.infer`` (cancelling it if the client goes away), encodes the
-answer in the thread pool and returns it with its metadata. Every :class:`ServiceError` is
+``POST /disparity`` is admitted by the engine the moment the request reaches the app, before
+its body is read (so a drain finishes it; see :class:`service.engine.Admission`), decodes the
+multipart pair in a sized thread pool, validates the parameters, awaits ``engine.infer``
+(cancelling it if the client goes away), encodes the answer in the thread pool and returns it
+with its metadata. Every :class:`ServiceError` is
 mapped to ``{"error": code, "detail": message}`` in one exception handler, and so are
 FastAPI's own validation errors and Starlette's HTTP errors.
 """
@@ -13,7 +15,7 @@ import asyncio
 import logging
 import math
 import time
-from collections.abc import AsyncIterator, Coroutine
+from collections.abc import AsyncIterator, Callable, Coroutine
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
@@ -29,8 +31,8 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service import codecs
-from service.engine import RANDOM_WEIGHTS_WARNING, EngineResult, InferenceEngine
-from service.errors import ALL_ERRORS, OverloadedError, PayloadTooLargeError, ServiceError
+from service.engine import RANDOM_WEIGHTS_WARNING, Admission, EngineResult, InferenceEngine
+from service.errors import ALL_ERRORS, DrainingError, OverloadedError, PayloadTooLargeError, ServiceError
 from service.metrics import METRICS_CONTENT_TYPE, Metrics
 from service.options import InferenceOptions, resolve_deadline, resolve_request_id
 from service.settings import Settings
@@ -153,6 +155,8 @@ class RequestState:
     started: float
     fields: dict[str, Any] = field(default_factory=dict)
     error: str | None = None
+    #: The engine's admission of an inference request, taken before its body is read.
+    admission: Admission | None = None
 
 
 def request_state(request: Request) -> RequestState:
@@ -171,15 +175,27 @@ def _error_response(error: ServiceError, request_id: str | None = None) -> JSONR
 
 
 class EdgeMiddleware:
-    """Pure ASGI: request id, upload byte limit, in-flight gauge, duration metric, access log."""
+    """Pure ASGI: request id, admission, upload byte limit, in-flight gauge, duration metric, access log.
+
+    An inference request is admitted (``admit()``) when it reaches the app, before a byte of its
+    body is read: a drain that begins while the body is still arriving or being decoded lets it
+    finish, and a request that arrives after the drain began is refused at once with 503
+    ``draining``, without reading its body.
+    """
 
     def __init__(
-        self, app: ASGIApp, metrics: Metrics, max_upload_bytes: int, known_paths: frozenset[str] = frozenset()
+        self,
+        app: ASGIApp,
+        metrics: Metrics,
+        max_upload_bytes: int,
+        known_paths: frozenset[str] = frozenset(),
+        admit: Callable[[], Admission] | None = None,
     ) -> None:
         self.app = app
         self.metrics = metrics
         self.max_upload_bytes = max_upload_bytes
         self.known_paths = known_paths
+        self.admit = admit
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -223,11 +239,22 @@ class EdgeMiddleware:
             await send(message)
 
         is_inference = scope.get("path") == "/disparity"
+        refused: ServiceError | None = None
+        if is_inference and self.admit is not None:
+            # First, before any await: see EdgeMiddleware's docstring and service.server's drain.
+            try:
+                state.admission = self.admit()
+            except DrainingError as draining:
+                refused = draining
         if is_inference:
             self.metrics.in_flight.inc()
         try:
             declared = headers.get("content-length")
-            if declared is not None and declared.isdigit() and int(declared) > self.max_upload_bytes:
+            if refused is not None:
+                state.error = refused.code
+                status = refused.http_status
+                await _error_response(refused, request_id)(scope, receive, send)
+            elif declared is not None and declared.isdigit() and int(declared) > self.max_upload_bytes:
                 error = PayloadTooLargeError(
                     f"request body of {declared} bytes exceeds the limit of {self.max_upload_bytes} bytes"
                 )
@@ -237,6 +264,8 @@ class EdgeMiddleware:
             else:
                 await self.app(scope, limited_receive, send_with_id)
         finally:
+            if state.admission is not None:
+                state.admission.release()
             if is_inference:
                 self.metrics.in_flight.dec()
             elapsed = time.monotonic() - started
@@ -448,7 +477,7 @@ def create_app(engine: InferenceEngine, metrics: Metrics, settings: Settings) ->
         height, width = int(left_img.shape[0]), int(left_img.shape[1])
         state.fields.update(height=height, width=width, format=output_format)
         result = await _unless_disconnected(
-            request, engine.infer(left_img, right_img, options, deadline, state.request_id)
+            request, engine.infer(left_img, right_img, options, deadline, state.request_id, state.admission)
         )
         if result is None:
             state.error = "client_disconnected"
@@ -493,5 +522,11 @@ def create_app(engine: InferenceEngine, metrics: Metrics, settings: Settings) ->
         return Response(metrics.render(), media_type=METRICS_CONTENT_TYPE)
 
     known = frozenset(str(getattr(route, "path", "")) for route in app.routes)
-    app.add_middleware(EdgeMiddleware, metrics=metrics, max_upload_bytes=settings.max_upload_bytes, known_paths=known)
+    app.add_middleware(
+        EdgeMiddleware,
+        metrics=metrics,
+        max_upload_bytes=settings.max_upload_bytes,
+        known_paths=known,
+        admit=engine.admit,
+    )
     return app

@@ -240,6 +240,39 @@ def test_drain_finishes_queued_requests_then_refuses(monkeypatch: pytest.MonkeyP
     asyncio.run(run())
 
 
+def test_a_request_admitted_before_the_drain_runs_through_it(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("CFNET_FAKE_DELAY_S", "0.1")
+
+    async def run() -> None:
+        engine = Engine(_settings(), Metrics(), predictor_module=FAKE)
+        await engine.start()
+        await wait_ready(engine)
+        admission = engine.admit()  # the transport began to receive it; its body is still arriving
+        assert engine.admitted == 1
+        engine.begin_drain()
+        assert not engine.ready and engine.draining
+        with pytest.raises(DrainingError):
+            engine.admit()  # a new request
+        with pytest.raises(DrainingError):
+            await _infer(engine, 8)  # one that was never admitted
+        shutdown = asyncio.ensure_future(engine.shutdown())
+        await asyncio.sleep(0.5)
+        assert not shutdown.done()  # waits for the admitted request
+        left, right = _pair(7)
+        with admission:
+            result = await engine.infer(left, right, NO_OPTIONS, _deadline(), "late-body", admission)
+        np.testing.assert_array_equal(result.disparity, left[..., 0].astype(np.float32))
+        assert not admission.open and engine.admitted == 0
+        admission.release()  # idempotent
+        assert engine.admitted == 0
+        with pytest.raises(DrainingError):  # a released admission admits nothing more
+            await engine.infer(left, right, NO_OPTIONS, _deadline(), "again", admission)
+        await asyncio.wait_for(shutdown, 30)
+        assert all(w.process is not None and not w.process.is_alive() for w in engine.workers)
+
+    asyncio.run(run())
+
+
 def test_a_worker_that_cannot_build_its_predictor_stops_the_service(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("CFNET_FAKE_FAIL_BUILD", "1")
     fatal: list[str] = []

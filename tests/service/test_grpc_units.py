@@ -17,8 +17,8 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
 from service import proto_gen
-from service.engine import EngineResult
-from service.errors import ALL_ERRORS, OverloadedError, ServiceError
+from service.engine import Admission, EngineResult
+from service.errors import ALL_ERRORS, DrainingError, OverloadedError, ServiceError
 from service.grpc_messages import decode_frame_images, image_message, map_array, map_message, mask_array, mask_message
 from service.grpc_server import GrpcFrontEnd, create_grpc_server
 from service.metrics import Metrics
@@ -139,6 +139,8 @@ class FakeEngine:
         self.error: ServiceError | None = None
         self.listeners: list[Callable[[], None]] = []
         self.calls = 0
+        self.admissions: list[Admission] = []
+        self.open_admissions = 0
 
     def add_listener(self, callback: Callable[[], None]) -> None:
         self.listeners.append(callback)
@@ -148,9 +150,27 @@ class FakeEngine:
         for callback in self.listeners:
             callback()
 
+    def admit(self) -> Admission:
+        if self.draining:
+            raise DrainingError("the fake engine is draining")
+        self.open_admissions += 1
+        admission = Admission(self._release)
+        self.admissions.append(admission)
+        return admission
+
+    def _release(self) -> None:
+        self.open_admissions -= 1
+
     async def infer(
-        self, left: np.ndarray, right: np.ndarray, options: InferenceOptions, deadline: float, request_id: str = ""
+        self,
+        left: np.ndarray,
+        right: np.ndarray,
+        options: InferenceOptions,
+        deadline: float,
+        request_id: str = "",
+        admission: Admission | None = None,
     ) -> EngineResult:
+        assert admission is not None and admission.open, "the front-end infers without an open admission"
         self.calls += 1
         if self.error is not None:
             raise self.error
@@ -247,6 +267,33 @@ async def test_each_engine_error_maps_to_its_status(front: Front, cls: type[Serv
         assert trailers["retry-after-s"] == "3" and trailers["grpc-retry-pushback-ms"] == "3000"
     samples = parse_metrics(metrics.render().decode())
     assert metric(samples, "cfnet_requests_total", transport="grpc", method="Predict", status=cls.grpc_code) == 1
+
+
+async def test_calls_are_admitted_on_arrival_and_released_at_their_end(front: Front) -> None:
+    _, engine, metrics, channel = front
+    assert pb.PredictResponse.FromString(await _raw_predict(channel)(_request())).result.status == pb.FRAME_STATUS_OK
+    frames = [pb.StreamPredictRequest(frame=pb.PredictRequest.FromString(_request()).frame) for _ in range(3)]
+    stream = channel.stream_stream(f"/{SERVICE_NAME}/StreamPredict")(f.SerializeToString() for f in frames)
+    answers = [pb.StreamPredictResponse.FromString(a).result async for a in stream]
+    assert [a.status for a in answers] == [pb.FRAME_STATUS_OK] * 3
+    with pytest.raises(grpc.aio.AioRpcError):  # refused before infer: still admitted, and released
+        await _raw_predict(channel)(b"\xff\xff")
+    await channel.unary_unary(f"/{SERVICE_NAME}/GetModelInfo")(b"")  # not inference: no admission
+    assert len(engine.admissions) == 3 and engine.calls == 4  # one per call, not per frame
+    end = time.monotonic() + 10  # the interceptor's release runs when the call's task ends
+    while engine.open_admissions and time.monotonic() < end:
+        await asyncio.sleep(0.02)
+    assert engine.open_admissions == 0 and not any(a.open for a in engine.admissions)
+    # Draining: a call that arrives now is refused with UNAVAILABLE/draining, the engine untouched.
+    engine.draining = True
+    for call in (_raw_predict(channel)(_request()), channel.stream_stream(f"/{SERVICE_NAME}/StreamPredict")(iter(()))):
+        with pytest.raises(grpc.aio.AioRpcError) as info:
+            await call if not hasattr(call, "__aiter__") else [a async for a in call]
+        assert info.value.code() == grpc.StatusCode.UNAVAILABLE
+        assert dict(info.value.trailing_metadata() or ())["cfnet-error"] == "draining"
+    assert engine.calls == 4 and len(engine.admissions) == 3
+    samples = parse_metrics(metrics.render().decode())
+    assert metric(samples, "cfnet_requests_total", transport="grpc", method="Predict", status="UNAVAILABLE") == 1
 
 
 async def test_health_follows_the_engine_and_draining(front: Front) -> None:

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from service.engine import EngineResult
-from service.errors import ALL_ERRORS, OverloadedError, ServiceError
+from service.engine import Admission, EngineResult
+from service.errors import ALL_ERRORS, DrainingError, OverloadedError, ServiceError
 from service.http_app import create_app
 from service.metrics import Metrics
 from service.options import InferenceOptions
@@ -25,10 +25,30 @@ class FakeEngine:
         self.ready = True
         self.draining = False
         self.calls: list[tuple[InferenceOptions, float, str]] = []
+        self.admissions: list[Admission] = []
+        self.open_admissions = 0
+
+    def admit(self) -> Admission:
+        if self.draining:
+            raise DrainingError("the fake engine is draining")
+        self.open_admissions += 1
+        admission = Admission(self._release)
+        self.admissions.append(admission)
+        return admission
+
+    def _release(self) -> None:
+        self.open_admissions -= 1
 
     async def infer(
-        self, left: np.ndarray, right: np.ndarray, options: InferenceOptions, deadline: float, request_id: str = ""
+        self,
+        left: np.ndarray,
+        right: np.ndarray,
+        options: InferenceOptions,
+        deadline: float,
+        request_id: str = "",
+        admission: Admission | None = None,
     ) -> EngineResult:
+        assert admission is not None and admission.open, "the app infers without an open admission"
         self.calls.append((options, deadline, request_id))
         if self.raise_next is not None:
             error, self.raise_next = self.raise_next, None
@@ -83,6 +103,29 @@ def test_every_service_error_maps_to_its_status_and_body(app_client: tuple[TestC
     assert metric(samples, "cfnet_requests_total", transport="http", method="POST /disparity", status="503") == 3
     bad_id = client.post("/disparity", files=files, headers={"X-Request-ID": "bad id\twith spaces"})
     assert bad_id.headers["x-request-id"] != "bad id\twith spaces" and len(bad_id.headers["x-request-id"]) == 32
+
+
+def test_admitted_before_the_body_is_read_and_released_after_the_answer(
+    app_client: tuple[TestClient, FakeEngine, Metrics],
+) -> None:
+    client, engine, metrics = app_client
+    files = pair_files(*random_pair(64, 128, seed=0))
+    assert client.post("/disparity", files=files).status_code == 200
+    engine.raise_next = OverloadedError("full")
+    assert client.post("/disparity", files=files).status_code == 429
+    assert client.post("/disparity", files={"left": files["left"]}).status_code == 422  # never reached infer
+    assert len(engine.admissions) == 3 and len(engine.calls) == 2
+    assert engine.open_admissions == 0 and not any(a.open for a in engine.admissions)
+    assert client.get("/v1/model").status_code == 200 and len(engine.admissions) == 3  # only inference is admitted
+    # Draining: a new request is refused before its body is read, with the JSON error shape.
+    engine.draining = True
+    r = client.post("/disparity", files=files, headers={"X-Request-ID": "late-1"})
+    assert r.status_code == 503 and r.json() == {"error": "draining", "detail": "the fake engine is draining"}
+    assert r.headers["x-request-id"] == "late-1"
+    assert len(engine.calls) == 2 and engine.open_admissions == 0
+    samples = parse_metrics(metrics.render().decode())
+    assert metric(samples, "cfnet_requests_total", transport="http", method="POST /disparity", status="503") == 1
+    assert metric(samples, "cfnet_requests_in_flight") == 0
 
 
 def test_readiness_follows_the_engine(app_client: tuple[TestClient, FakeEngine, Metrics]) -> None:
