@@ -1,13 +1,28 @@
-"""Run the front-end: the engine and the HTTP app in one asyncio loop, with a draining SIGTERM."""
+"""Run the front-end: the engine and the HTTP app in one asyncio loop, with a draining SIGTERM.
+
+Ports: with ``http_port``/``grpc_port`` 0 each server binds a free port itself (no port is
+picked, released and bound again, which another process could take in between). Once both
+listen, the log says ``listening: HTTP <host>:<port>, gRPC <host>:<port>`` and, with
+``port_file``, the same goes into that file as JSON, written atomically (see :func:`write_port_file`).
+
+Drain: SIGTERM (or SIGINT) turns readiness and gRPC health off and refuses new requests; every
+request the transports had begun to receive by then is admitted (see
+:class:`service.engine.Admission`) and finishes within ``shutdown_grace_s``.
+"""
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import logging
+import os
 import signal
-from collections.abc import Callable, Generator
+import socket
+from collections.abc import Callable, Generator, Sequence
+from pathlib import Path
 from types import FrameType
+from typing import Any
 
 import uvicorn
 
@@ -20,6 +35,31 @@ from service.worker import DEFAULT_PREDICTOR
 logger = logging.getLogger(__name__)
 
 EXIT_WORKER_FAILED = 1
+EXIT_PORT_FILE_FAILED = 1
+
+
+def write_port_file(path: Path, ports: dict[str, Any]) -> None:
+    """Write ``ports`` as JSON to ``path`` atomically: a reader sees no file or the whole of it.
+
+    The JSON goes to a temporary file beside ``path`` (same file system), is flushed to disk,
+    then renamed over ``path``.
+    """
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "w", encoding="utf-8") as f:
+        json.dump(ports, f)
+        f.write("\n")
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _remove_port_file(path: Path) -> None:
+    """Remove our port file at exit, unless another process has written it since."""
+    try:
+        if json.loads(path.read_text(encoding="utf-8")).get("pid") == os.getpid():
+            path.unlink()
+    except (OSError, ValueError):
+        pass
 
 
 class DrainingServer(uvicorn.Server):
@@ -27,11 +67,23 @@ class DrainingServer(uvicorn.Server):
 
     uvicorn then stops listening and waits for the accepted requests to finish. Unlike
     uvicorn's default, the signal is not re-raised afterwards, so a drained shutdown exits 0.
+    ``on_listening`` gets uvicorn's listening sockets once it accepts connections.
     """
 
-    def __init__(self, config: uvicorn.Config, on_signal: Callable[[int], None]) -> None:
+    def __init__(
+        self,
+        config: uvicorn.Config,
+        on_signal: Callable[[int], None],
+        on_listening: Callable[[Sequence[socket.socket]], None],
+    ) -> None:
         super().__init__(config)
         self._on_signal = on_signal
+        self._on_listening = on_listening
+
+    async def startup(self, sockets: list[socket.socket] | None = None) -> None:
+        await super().startup(sockets=sockets)
+        if self.started and not self.should_exit:
+            self._on_listening([s for server in self.servers for s in (server.sockets or ())])
 
     @contextlib.contextmanager
     def capture_signals(self) -> Generator[None, None, None]:
@@ -73,7 +125,7 @@ async def serve(settings: Settings, *, predictor_module: str = DEFAULT_PREDICTOR
 
     engine = Engine(settings, metrics, on_fatal=on_fatal, predictor_module=predictor_module)
     app = create_app(engine, metrics, settings)
-    grpc_front, _ = await create_grpc_server(engine, metrics, settings)
+    grpc_front, grpc_port = await create_grpc_server(engine, metrics, settings)
     config = uvicorn.Config(
         app,
         host=settings.host,
@@ -84,16 +136,49 @@ async def serve(settings: Settings, *, predictor_module: str = DEFAULT_PREDICTOR
         timeout_graceful_shutdown=int(settings.shutdown_grace_s),
         server_header=False,
     )
-    def on_signal(sig: int) -> None:
+    loop = asyncio.get_running_loop()
+
+    def drain() -> None:
         engine.begin_drain()
         grpc_front.begin_shutdown()
 
-    server = DrainingServer(config, on_signal=on_signal)
+    def on_signal(sig: int) -> None:
+        # The drain (readiness off, admission refused) runs one loop iteration after the signal's
+        # handler: a request whose headers uvicorn parsed before the signal (a task created, its
+        # first step queued) or a gRPC call that arrived before it then takes its admission first,
+        # so every request the server had begun to receive finishes.
+        loop.call_soon(drain)
+
+    wrote_port_file = False
+
+    def on_listening(http_sockets: Sequence[socket.socket]) -> None:
+        nonlocal wrote_port_file, exit_code
+        # With a host of several addresses (and port 0) each may get its own port: report the first.
+        http_port = int(http_sockets[0].getsockname()[1]) if http_sockets else settings.http_port
+        logger.info("listening: HTTP %s:%d, gRPC %s:%d", settings.host, http_port, settings.host, grpc_port)
+        if settings.port_file is None:
+            return
+        ports = {"pid": os.getpid(), "host": settings.host, "http_port": http_port, "grpc_port": grpc_port}
+        try:
+            write_port_file(settings.port_file, ports)
+            wrote_port_file = True
+        except OSError as exc:
+            logger.critical("stopping: cannot write the port file %s: %s", settings.port_file, exc)
+            exit_code = EXIT_PORT_FILE_FAILED
+            assert server is not None
+            server.should_exit = True
+
+    server = DrainingServer(config, on_signal=on_signal, on_listening=on_listening)
     await engine.start()
     await grpc_front.start()
     try:
         await server.serve()
     finally:
-        await grpc_front.stop()
-        await engine.shutdown()
+        try:
+            await grpc_front.stop()
+            await engine.shutdown()
+        finally:
+            # Last: while it drains, the process still listens on what the file says.
+            if wrote_port_file and settings.port_file is not None:
+                _remove_port_file(settings.port_file)
     return exit_code

@@ -49,6 +49,12 @@ class Settings(BaseSettings):
     grpc_port: int = Field(
         50051, ge=0, le=65535, description="gRPC port, used by the gRPC front-end (0: pick a free one)"
     )
+    port_file: Path | None = Field(
+        None,
+        description="once HTTP and gRPC listen, write the ports they bound here as JSON "
+        '{"pid", "host", "http_port", "grpc_port"} (atomically; removed at exit): how a launcher '
+        "that passes port 0 learns them",
+    )
     checkpoint: Path | None = Field(
         default_factory=lambda: shipped_checkpoint(),
         description="CFNet checkpoint to load (the authors' .ckpt or one saved by model/); default: the "
@@ -149,7 +155,7 @@ class Settings(BaseSettings):
                 return {**data, "checkpoint": None}
         return data
 
-    @field_validator("checkpoint", mode="before")
+    @field_validator("checkpoint", "port_file", mode="before")
     @classmethod
     def _empty_checkpoint(cls, value: object) -> object:
         return None if value == "" else value

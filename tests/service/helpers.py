@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import io
+import json
 import os
-import re
 import signal
 import socket
 import subprocess
@@ -35,33 +35,41 @@ BASE_ENV = {
 
 
 def free_port() -> int:
+    """A port that was free a moment ago, for a daemon that cannot bind port 0 and say which it
+    got (nginx, Prometheus). It may be taken again before the daemon binds it: start such daemons
+    with :func:`tests.deploy.support.start_on_free_ports`, which retries. Our own servers never
+    need it: they bind port 0 themselves and report their ports (:class:`ServiceProcess`)."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
 
 
 class ServiceProcess:
-    """``python -m service`` on 127.0.0.1 with a free port, its log in a file."""
+    """``python -m service`` on 127.0.0.1, its log in a file.
+
+    The server binds HTTP and gRPC to port 0 itself (unless ``http_port``/``grpc_port`` are given)
+    and writes the ports it got to its port file (``CFNET_PORT_FILE``) once both listen;
+    :meth:`wait_listening` reads them back. No port is picked here and bound there later, so
+    servers started side by side can never meet on one port. ``port``, ``grpc_port``, ``url``,
+    ``grpc_target`` and ``client`` wait for the port file on first use.
+    """
 
     def __init__(self, log_path: Path, *, argv: Sequence[str] = ("-m", "service"), **settings: str) -> None:
-        self.port = free_port()
-        self.grpc_port = free_port()
         env = {k: v for k, v in os.environ.items() if not k.startswith("CFNET_")}
         env.update(BASE_ENV)
+        env.update(CFNET_HTTP_PORT="0", CFNET_GRPC_PORT="0")
         env.update({f"CFNET_{k.upper()}": str(v) for k, v in settings.items()})
-        env.update(CFNET_HOST="127.0.0.1", CFNET_HTTP_PORT=str(self.port), OMP_WAIT_POLICY="PASSIVE")
-        env.setdefault("CFNET_GRPC_PORT", str(self.grpc_port))
-        #: With grpc_port 0 the server picks a free port, which wait_ready() reads from its log.
-        self._grpc_port_from_log = env["CFNET_GRPC_PORT"] == "0"
+        self.port_file = log_path.with_name(log_path.stem + ".ports.json")
+        self.port_file.unlink(missing_ok=True)  # never read a previous run's ports
+        env.update(CFNET_HOST="127.0.0.1", CFNET_PORT_FILE=str(self.port_file), OMP_WAIT_POLICY="PASSIVE")
         env["PYTHONPATH"] = str(REPO)
         self.log_path = log_path
         self._log = open(log_path, "wb")  # noqa: SIM115 - closed in stop()
         self.proc = subprocess.Popen(
             [sys.executable, *argv], cwd=REPO, env=env, stdout=self._log, stderr=subprocess.STDOUT
         )
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.grpc_target = f"127.0.0.1:{self.grpc_port}"
-        self.client = httpx.Client(base_url=self.url, timeout=120.0)
+        self._ports: tuple[int, int] | None = None
+        self._client: httpx.Client | None = None
 
     @property
     def pid(self) -> int:
@@ -70,18 +78,58 @@ class ServiceProcess:
     def log(self) -> str:
         return self.log_path.read_text(errors="replace")
 
-    def wait_ready(self, timeout: float = 120.0) -> None:
+    def wait_listening(self, timeout: float = 180.0) -> tuple[int, int]:
+        """``(http_port, grpc_port)`` from the server's port file, once both servers listen."""
+        if self._ports is not None:
+            return self._ports
         end = time.monotonic() + timeout
+        while True:
+            # The server writes the file atomically (rename), so it is absent or complete.
+            try:
+                ports = json.loads(self.port_file.read_text())
+            except FileNotFoundError:
+                ports = None
+            if ports is not None:
+                assert ports["pid"] == self.proc.pid, f"{self.port_file} is another process's: {ports}"
+                self._ports = (int(ports["http_port"]), int(ports["grpc_port"]))
+                return self._ports
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"service exited with {self.proc.returncode} before listening:\n{self.log()}")
+            if time.monotonic() >= end:
+                raise TimeoutError(f"service not listening after {timeout} s:\n{self.log()}")
+            time.sleep(0.05)
+
+    @property
+    def port(self) -> int:
+        return self.wait_listening()[0]
+
+    @property
+    def grpc_port(self) -> int:
+        return self.wait_listening()[1]
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    @property
+    def grpc_target(self) -> str:
+        return f"127.0.0.1:{self.grpc_port}"
+
+    @property
+    def client(self) -> httpx.Client:
+        if self._client is None:
+            self._client = httpx.Client(base_url=self.url, timeout=120.0)
+        return self._client
+
+    def wait_ready(self, timeout: float = 180.0) -> None:
+        """Wait until ``/readyz`` says ready (a worker loaded and warmed up)."""
+        end = time.monotonic() + timeout
+        self.wait_listening(timeout)
         while time.monotonic() < end:
             if self.proc.poll() is not None:
                 raise RuntimeError(f"service exited with {self.proc.returncode}:\n{self.log()}")
             try:
-                if self.client.get("/readyz", timeout=2.0).status_code == 200:
-                    if self._grpc_port_from_log:
-                        found = re.search(r"gRPC listening on [^\s:]+:(\d+)", self.log())
-                        assert found, f"no gRPC port in the log:\n{self.log()}"
-                        self.grpc_port = int(found.group(1))
-                        self.grpc_target = f"127.0.0.1:{self.grpc_port}"
+                if self.client.get("/readyz", timeout=10.0).status_code == 200:
                     return
             except httpx.TransportError:
                 pass
@@ -96,7 +144,8 @@ class ServiceProcess:
         return parse_metrics(self.client.get("/metrics").text)
 
     def stop(self) -> int:
-        self.client.close()
+        if self._client is not None:
+            self._client.close()
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGTERM)
             try:
