@@ -4,8 +4,15 @@ from __future__ import annotations
 
 import importlib.util
 import sys
+import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from types import ModuleType
+from typing import Protocol, TypeVar
+
+import httpx
+
+from tests.service.helpers import free_port
 
 REPO = Path(__file__).resolve().parents[2]
 DEPLOY = REPO / "deploy"
@@ -22,3 +29,54 @@ def load_render() -> ModuleType:
     sys.modules[name] = module
     spec.loader.exec_module(module)
     return module
+
+
+class Daemon(Protocol):
+    """A server process the tests start (nginx, Prometheus)."""
+
+    def alive(self) -> bool: ...
+
+    def log(self) -> str: ...
+
+    def stop(self) -> None: ...
+
+
+D = TypeVar("D", bound=Daemon)
+
+
+def start_on_free_ports(
+    start: Callable[[Sequence[int]], D],
+    count: int,
+    is_up: Callable[[Sequence[int]], bool],
+    what: str,
+    timeout: float = 60.0,
+    attempts: int = 5,
+) -> tuple[D, list[int]]:
+    """Start a daemon that cannot bind port 0 and report its port (nginx, Prometheus) on
+    ``count`` free ports: ``start(ports)``, then wait until ``is_up(ports)`` while it is alive.
+
+    A port that was free when picked may be taken before the daemon binds it (a busy machine,
+    other test servers): the daemon then exits with "address already in use" and it is started
+    again on new ports, up to ``attempts`` times. Any other exit, or no ``is_up`` within
+    ``timeout`` seconds, fails with the daemon's log.
+    """
+    for _ in range(attempts):
+        ports = [free_port() for _ in range(count)]
+        daemon = start(ports)
+        end = time.monotonic() + timeout
+        while daemon.alive():
+            try:
+                up = is_up(ports)
+            except (httpx.TransportError, OSError):
+                up = False
+            if up and daemon.alive():  # alive: the answer came from this daemon, not a port's new owner
+                return daemon, ports
+            if time.monotonic() >= end:
+                daemon.stop()
+                raise AssertionError(f"{what} not up within {timeout} s on ports {ports}:\n{daemon.log()}")
+            time.sleep(0.2)
+        daemon.stop()
+        log = daemon.log()
+        if "address already in use" not in log.lower():
+            raise AssertionError(f"{what} exited on ports {ports}:\n{log}")
+    raise AssertionError(f"{what}: its ports were taken {attempts} times in a row")

@@ -19,7 +19,7 @@ import ssl
 import subprocess
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -28,8 +28,8 @@ import httpx
 import numpy as np
 import pytest
 
-from tests.deploy.support import load_render
-from tests.service.helpers import REPO, ServiceProcess, free_port, load_npz, metric, pair_files, random_pair
+from tests.deploy.support import load_render, start_on_free_ports
+from tests.service.helpers import REPO, ServiceProcess, load_npz, metric, pair_files, random_pair
 
 NGINX = shutil.which("nginx") or ("/usr/sbin/nginx" if os.access("/usr/sbin/nginx", os.X_OK) else None)
 PROMETHEUS = shutil.which("prometheus")
@@ -194,20 +194,22 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
             )
         for service in services:
             service.wait_ready(timeout=180)
-        tls_port, status_port = free_port(), free_port()
-        stack = Stack(root, certs, services, None, nginx_dir, tls_port, status_port)  # type: ignore[arg-type]
-        stack.render_nginx(mtls=False)
-        conf = nginx_dir / "nginx.conf"
-        nginx = Daemon([NGINX, "-p", str(nginx_dir), "-c", str(conf), "-g", "daemon off;"], root / "nginx.out")  # type: ignore[list-item]
+        stack = Stack(root, certs, services, None, nginx_dir, 0, 0)  # type: ignore[arg-type]
+
+        def start_nginx(ports: Sequence[int]) -> Daemon:
+            stack.tls_port, stack.status_port = ports
+            stack.render_nginx(mtls=False)
+            conf = nginx_dir / "nginx.conf"
+            (nginx_dir / "error.log").unlink(missing_ok=True)  # a failed attempt's errors are not this one's
+            assert NGINX is not None  # the module is skipped without it
+            return Daemon([NGINX, "-p", str(nginx_dir), "-c", str(conf), "-g", "daemon off;"], root / "nginx.out")
+
+        def nginx_up(ports: Sequence[int]) -> bool:
+            r = httpx.get(f"http://127.0.0.1:{ports[1]}/healthz", timeout=5.0, trust_env=False)
+            return r.status_code == 200 and r.headers.get("server", "").startswith("nginx")
+
+        nginx, _ = start_on_free_ports(start_nginx, 2, nginx_up, "nginx")
         stack.nginx = nginx
-        wait_for(
-            lambda: (
-                httpx.get(f"http://127.0.0.1:{status_port}/healthz", timeout=1.0, trust_env=False).status_code == 200
-            ),
-            20,
-            "nginx status port",
-            stack.nginx_log,
-        )
         yield stack
     finally:
         if nginx is not None:
@@ -434,28 +436,28 @@ def _prom_query(base: str, query: str) -> dict[tuple[tuple[str, str], ...], floa
 
 
 def test_prometheus_scrapes_both_instances_and_counts_what_was_sent(stack: Stack, tmp_path: Path) -> None:
-    port = free_port()
     targets = [s.url.removeprefix("http://") for s in stack.services]
-    config = render.render_prometheus(tmp_path / "prometheus", targets, self_address=f"127.0.0.1:{port}")
-    done = subprocess.run([PROMTOOL, "check", "config", str(config)], capture_output=True, text=True)
-    assert done.returncode == 0, done.stdout + done.stderr
-    prometheus = Daemon(
-        [
-            PROMETHEUS,  # type: ignore[list-item]
+
+    def start_prometheus(ports: Sequence[int]) -> Daemon:
+        assert PROMETHEUS is not None and PROMTOOL is not None  # the module is skipped without them
+        config = render.render_prometheus(tmp_path / "prometheus", targets, self_address=f"127.0.0.1:{ports[0]}")
+        done = subprocess.run([PROMTOOL, "check", "config", str(config)], capture_output=True, text=True)
+        assert done.returncode == 0, done.stdout + done.stderr
+        argv = [
+            PROMETHEUS,
             f"--config.file={config}",
             f"--storage.tsdb.path={tmp_path / 'data'}",
-            f"--web.listen-address=127.0.0.1:{port}",
-        ],
-        tmp_path / "prometheus.log",
-    )
+            f"--web.listen-address=127.0.0.1:{ports[0]}",
+        ]
+        return Daemon(argv, tmp_path / "prometheus.log")
+
+    def prometheus_up(ports: Sequence[int]) -> bool:
+        r = httpx.get(f"http://127.0.0.1:{ports[0]}/-/ready", timeout=5, trust_env=False)
+        return r.status_code == 200 and "Prometheus" in r.text
+
+    prometheus, (port,) = start_on_free_ports(start_prometheus, 1, prometheus_up, "Prometheus", timeout=120)
     base = f"http://127.0.0.1:{port}"
     try:
-        wait_for(
-            lambda: httpx.get(f"{base}/-/ready", timeout=2, trust_env=False).status_code == 200,
-            60,
-            "Prometheus ready",
-            prometheus.log,
-        )
         ups = wait_for(
             lambda: (r := _prom_query(base, 'up{job="cfnet"} == 1')) and len(r) == 2 and r,
             60,
