@@ -4,7 +4,8 @@
 # from PyPI into the project's venv), then validates every compose file combination, lints the
 # Dockerfile, checks the Prometheus configuration and rules and runs their unit tests, checks the
 # rendered nginx configuration, validates the Grafana provisioning and dashboard, and checks
-# the env-variable table of docs/deploy.md. Exits non-zero on the first failure.
+# the env-variable table of docs/deploy.md, and renders and validates the Kubernetes manifests
+# (deploy/k8s/ci_check.sh). Exits non-zero on the first failure.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY="${PY:-.venv/bin/python}"
@@ -105,5 +106,9 @@ promtool check rules "$tmp/dashboard.rules.yml" >/dev/null
 # ---------------------------------------------------------------- docs
 step "docs/deploy.md env table matches service/settings.py"
 "$PY" deploy/env_table.py --check
+
+# ---------------------------------------------------------------- Kubernetes
+step "Kubernetes manifests (deploy/k8s/ci_check.sh)"
+bash deploy/k8s/ci_check.sh
 
 step "all deployment checks passed"

@@ -112,6 +112,11 @@ def rule_object_text() -> str:
     return _RULE_HEADER.format(sources=sources) + body
 
 
+def _show(path: Path) -> str:
+    """``path`` relative to the repository when inside it."""
+    return str(path.relative_to(REPO)) if path.is_relative_to(REPO) else str(path)
+
+
 def _out(line: str) -> None:
     sys.stdout.write(line + "\n")
 
@@ -125,14 +130,13 @@ def gen_rules(check: bool) -> int:
     if check:
         if not RULE_OBJECT.is_file() or RULE_OBJECT.read_text() != text:
             _err(
-                f"{RULE_OBJECT.relative_to(REPO)} differs from {RULES_DIR.relative_to(REPO)}: "
-                "run `python deploy/k8s/manifests.py gen-rules`"
+                f"{_show(RULE_OBJECT)} differs from {_show(RULES_DIR)}: run `python deploy/k8s/manifests.py gen-rules`"
             )
             return 1
-        _out(f"{RULE_OBJECT.relative_to(REPO)} matches the rules files")
+        _out(f"{_show(RULE_OBJECT)} matches the rules files")
         return 0
     RULE_OBJECT.write_text(text)
-    _out(f"wrote {RULE_OBJECT.relative_to(REPO)}")
+    _out(f"wrote {_show(RULE_OBJECT)}")
     return 0
 
 

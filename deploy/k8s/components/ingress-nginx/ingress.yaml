@@ -25,11 +25,12 @@ metadata:
     nginx.ingress.kubernetes.io/proxy-send-timeout: "60"
     # > CFNET_MAX_TIMEOUT_S (120 s).
     nginx.ingress.kubernetes.io/proxy-read-timeout: "130"
-    # POST /disparity is a pure function of its body: retry on another pod only when it never
-    # ran (connection error) or the pod answered 503 (no worker ready, draining).
-    nginx.ingress.kubernetes.io/proxy-next-upstream: error http_503 non_idempotent
-    nginx.ingress.kubernetes.io/proxy-next-upstream-tries: "2"
-    nginx.ingress.kubernetes.io/proxy-next-upstream-timeout: "30"
+    # POST /disparity is a pure function of its body: resend it to another pod when the
+    # connection failed or broke, the connect timed out or the pod answered 503 (no worker
+    # ready, draining), within the first 10 s only (a read timeout is never retried).
+    nginx.ingress.kubernetes.io/proxy-next-upstream: error timeout http_503 non_idempotent
+    nginx.ingress.kubernetes.io/proxy-next-upstream-tries: "3"
+    nginx.ingress.kubernetes.io/proxy-next-upstream-timeout: "10"
     # Per client address: 30 requests/s with a burst of 60, 32 connections.
     nginx.ingress.kubernetes.io/limit-rps: "30"
     nginx.ingress.kubernetes.io/limit-burst-multiplier: "2"
@@ -107,9 +108,13 @@ metadata:
     # grpc_read_timeout / grpc_send_timeout: a stream may wait this long for a frame.
     nginx.ingress.kubernetes.io/proxy-read-timeout: "300"
     nginx.ingress.kubernetes.io/proxy-send-timeout: "300"
-    # Retried on another pod only when the call could not be sent at all.
-    nginx.ingress.kubernetes.io/proxy-next-upstream: error
-    nginx.ingress.kubernetes.io/proxy-next-upstream-tries: "2"
+    # As deploy/nginx's grpc_next_upstream: another pod when the connection failed or the
+    # connect timed out, within 10 s. (Whether the controller also emits grpc_next_upstream
+    # from these, and not only proxy_next_upstream, depends on its version: check the
+    # generated nginx.conf of yours.)
+    nginx.ingress.kubernetes.io/proxy-next-upstream: error timeout non_idempotent
+    nginx.ingress.kubernetes.io/proxy-next-upstream-tries: "3"
+    nginx.ingress.kubernetes.io/proxy-next-upstream-timeout: "10"
     nginx.ingress.kubernetes.io/limit-rps: "30"
     nginx.ingress.kubernetes.io/limit-burst-multiplier: "2"
     nginx.ingress.kubernetes.io/limit-connections: "32"
