@@ -4,7 +4,8 @@
     python -m service.proto_gen --force    # always regenerate
     python -m service.proto_gen --check    # exit 1 when the stubs are missing or stale
 
-The stubs are build outputs (git ignores them): the proto path ``-Iservice/pb=proto`` mirrors
+The stubs are build outputs (git ignores them; a wheel gets them from the build step in
+``setup.py``, which calls :func:`generate`): the proto path ``-Iservice/pb=proto`` mirrors
 the Python package, so ``proto/cfnet/v1/stereo_depth.proto`` becomes the importable modules
 ``service.pb.cfnet.v1.stereo_depth_pb2`` and ``..._pb2_grpc`` (whose imports then resolve
 inside the package). A stamp file records the sha256 of the sources and of the generator's
@@ -106,8 +107,16 @@ def stamp_value() -> str:
 
 
 def stubs_current() -> bool:
-    """The stamp matches the sources (and the stub module exists)."""
-    if not STAMP.is_file() or not (PB_PACKAGE_DIR / "cfnet" / "v1" / "stereo_depth_pb2.py").is_file():
+    """The stub module exists and the stamp matches the sources.
+
+    Without the sources beside the package (an install from a wheel, whose build step in
+    setup.py generated the stubs into it) the installed stubs are current by definition.
+    """
+    if not (PB_PACKAGE_DIR / "cfnet" / "v1" / "stereo_depth_pb2.py").is_file():
+        return False
+    if not (PROTO_ROOT / "cfnet" / "v1" / "stereo_depth.proto").is_file():
+        return True
+    if not STAMP.is_file():
         return False
     recorded = STAMP.read_text().split()
     return bool(recorded) and recorded[0] == source_digest()
