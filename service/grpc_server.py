@@ -19,7 +19,8 @@ An inference call is admitted by the engine (:class:`service.engine.Admission`) 
 before its first message is read: a server interceptor takes the admission in the call's own
 task, so a Predict whose message is still arriving, or a PredictSequence still sending frames,
 when the drain begins is answered in full, and a call that arrives after it gets
-UNAVAILABLE/``draining``.
+UNAVAILABLE/``draining``. The server keeps listening (refusing) until the admitted calls are
+answered and only then stops, since grpc cancels calls that arrive once its stop began.
 """
 
 from __future__ import annotations
@@ -101,9 +102,11 @@ class _AdmitOnArrival(grpc.aio.ServerInterceptor):
     to the call (the handler releases it earlier when it returns).
     """
 
-    def __init__(self, engine: ListenableEngine) -> None:
+    def __init__(self, engine: ListenableEngine, calls: set[asyncio.Task[Any]]) -> None:
         self._engine = engine
         self._methods = frozenset(f"/{SERVICE_NAME}/{name}" for name in INFERENCE_METHODS)
+        #: The tasks of the admitted calls not yet ended (the front-end's drain waits for them).
+        self._calls = calls
 
     async def intercept_service(
         self,
@@ -120,7 +123,13 @@ class _AdmitOnArrival(grpc.aio.ServerInterceptor):
                 if task is None:  # pragma: no cover - grpc.aio always runs calls in a task
                     admission.release()
                 else:
-                    task.add_done_callback(lambda _task: admission.release())
+                    self._calls.add(task)
+
+                    def ended(done: asyncio.Task[Any]) -> None:
+                        admission.release()
+                        self._calls.discard(done)
+
+                    task.add_done_callback(ended)
                     _ARRIVAL.set(admission)
         return await continuation(handler_call_details)
 
@@ -165,7 +174,11 @@ class GrpcFrontEnd:
         self.settings = settings
         self.port = 0
         self._pool = ThreadPoolExecutor(max_workers=settings.decode_threads, thread_name_prefix="cfnet-grpc-codec")
-        self._server = grpc.aio.server(options=server_options(settings), interceptors=(_AdmitOnArrival(engine),))
+        #: Tasks of the admitted inference calls still running, from their arrival (see stop()).
+        self._calls: set[asyncio.Task[Any]] = set()
+        self._server = grpc.aio.server(
+            options=server_options(settings), interceptors=(_AdmitOnArrival(engine, self._calls),)
+        )
         self.health = health.aio.HealthServicer()
         self._health_dirty = asyncio.Event()
         self._drain = asyncio.Event()
@@ -232,8 +245,17 @@ class GrpcFrontEnd:
         self._drain.set()
         grace = self.settings.shutdown_grace_s if grace_s is None else grace_s
         await self.health.enter_graceful_shutdown()
-        logger.info("gRPC: stopping, in-flight calls have %.0f s", grace)
-        await self._server.stop(grace)
+        end = time.monotonic() + grace
+        # Serve on until the admitted calls are answered, refusing new ones with UNAVAILABLE/draining
+        # (which robots retry elsewhere): grpc's own stop cancels calls that arrive after it began
+        # (CANCELLED, which they do not retry). Only then stop, for what is left of the grace period.
+        if self._calls:
+            logger.info("gRPC: draining, %d admitted call(s) have %.0f s", len(self._calls), grace)
+        while self._calls and time.monotonic() < end:
+            await asyncio.wait(set(self._calls), timeout=max(0.0, end - time.monotonic()))
+        remaining = max(0.0, end - time.monotonic())
+        logger.info("gRPC: stopping, in-flight calls have %.0f s", remaining)
+        await self._server.stop(remaining)
         for task in list(self._background):
             task.cancel()
         await asyncio.gather(*self._background, return_exceptions=True)

@@ -194,11 +194,14 @@ async def test_sigterm_finishes_a_sequence_call_that_arrived_before_it(tmp_path:
             predict = channel.unary_unary(f"/{SERVICE_NAME}/Predict")
             with pytest.raises(grpc.aio.AioRpcError) as info:
                 await predict(_predict_request(401), timeout=30)
+            # Refused by the draining server itself (it serves on until the admitted call ends),
+            # with the status robots retry elsewhere, not grpc's CANCELLED of a stopping server.
             assert info.value.code() == grpc.StatusCode.UNAVAILABLE, info.value
+            assert dict(info.value.trailing_metadata() or ())["cfnet-error"] == "draining"
             for marker_id in (400, 402, 403):
                 await call.write(_sequence_request(marker_id))
             await call.done_writing()
-            response = pb.PredictSequenceResponse.FromString(await asyncio.wait_for(call, 60))
+            response = pb.PredictSequenceResponse.FromString(await asyncio.wait_for(call, 120))
         assert [r.frame_id for r in response.results] == ["f400", "f402", "f403"]
         assert [r.status for r in response.results] == [pb.FRAME_STATUS_OK] * 3, response.results
         for result, marker_id in zip(response.results, (400, 402, 403), strict=True):
