@@ -379,7 +379,7 @@ def _reload_nginx(stack: Stack, mtls: bool) -> None:
             return client.get("/readyz").status_code == 403
 
     if mtls:
-        wait_for(refused_without_cert, 20, "nginx reload with mutual TLS", stack.nginx_log)
+        wait_for(refused_without_cert, 60, "nginx reload with mutual TLS", stack.nginx_log)
 
 
 def test_mutual_tls_admits_the_robot_and_refuses_the_rest(
@@ -460,7 +460,7 @@ def test_prometheus_scrapes_both_instances_and_counts_what_was_sent(stack: Stack
     try:
         ups = wait_for(
             lambda: (r := _prom_query(base, 'up{job="cfnet"} == 1')) and len(r) == 2 and r,
-            60,
+            120,
             "both instances up in Prometheus",
             prometheus.log,
         )
@@ -472,7 +472,7 @@ def test_prometheus_scrapes_both_instances_and_counts_what_was_sent(stack: Stack
             )
             wait_for(
                 lambda q=query, n=sent: _prom_query(base, q) == {(): float(n)},
-                30,
+                120,
                 f"{query} == {sent} (got {_prom_query(base, query)})",
                 prometheus.log,
             )

@@ -136,6 +136,21 @@ class ServiceProcess:
             time.sleep(0.1)
         raise TimeoutError(f"service not ready after {timeout} s:\n{self.log()}")
 
+    def wait_metric(self, name: str, at_least: float, timeout: float = 120.0, **labels: str) -> float:
+        """Wait until the sample ``name{labels}`` reaches ``at_least``; returns its value.
+
+        Tests wait on what the server reports (a batch dispatched, requests in flight) rather
+        than sleeping and hoping: on a busy machine a sleep is never long enough.
+        """
+        end = time.monotonic() + timeout
+        while True:
+            value = metric(self.metrics(), name, **labels)
+            if value >= at_least:
+                return value
+            if self.proc.poll() is not None or time.monotonic() >= end:
+                raise AssertionError(f"{name}{labels} = {value} < {at_least} after {timeout} s:\n{self.log()}")
+            time.sleep(0.02)
+
     def worker_pids(self) -> list[int]:
         info = self.client.get("/v1/model").json()
         return [w["pid"] for w in info["workers"] if w["pid"] is not None]

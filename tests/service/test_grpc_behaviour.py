@@ -27,7 +27,9 @@ from tests.service.helpers import ServiceProcess, encode, metric
 
 pytestmark = pytest.mark.anyio
 FAKE_SERVER = ("-m", "tests.service.fake_server")
-DELAY_S = 0.3
+#: Seconds of one fake forward pass: long enough that what a test queues behind a running frame
+#: is still queued when it looks, even on a busy machine.
+DELAY_S = 1.0
 MAX_MESSAGE = 2 * 1024 * 1024
 
 
@@ -100,24 +102,35 @@ async def test_stream_answers_every_frame_in_order_in_batches(server: ServicePro
     assert all(r.metadata["request_id"].endswith(f":{r.index}") for r in results)
 
 
+async def wait_ran(server: ServiceProcess, markers: set[int], timeout: float = 120.0) -> None:
+    """Wait until the fake model has run every pair of ``markers``."""
+    end = time.monotonic() + timeout
+    while not markers <= ran(server):
+        assert time.monotonic() < end, f"{sorted(markers - ran(server))} did not run within {timeout} s"
+        await asyncio.sleep(0.05)
+
+
+async def wait_batches(server: ServiceProcess, at_least: float) -> None:
+    """Wait until ``at_least`` batches have been handed to the worker (counted at dispatch)."""
+    await asyncio.to_thread(server.wait_metric, "cfnet_batch_size_count", at_least)
+
+
 async def test_sequence_batches_as_frames_arrive(server: ServiceProcess) -> None:
     async def frames() -> AsyncIterator[Frame]:
         for i in range(10, 16):
             yield frame(i)
-        await asyncio.sleep(1.5)  # the first frames have run long before the stream ends
+        # Computed while the upload goes on: all six have run before the stream's last frame is
+        # even sent (a server that only computed at the end would never get here).
+        await wait_ran(server, set(range(10, 16)))
         yield frame(16)
 
     async with AsyncStereoClient(server.grpc_target, plaintext=True) as client:
-        started = time.monotonic()
         results = await client.predict_sequence(frames())
-        elapsed = time.monotonic() - started
     assert [r.frame_id for r in results] == [f"f{i}" for i in range(10, 17)]
     for i, r in enumerate(results, start=10):
         check_maps(r, i)
     assert max(r.metadata["batch_size"] for r in results) > 1
-    # Computed while the upload went on: the last frame alone after the pause, not 7 at the end.
-    assert results[-1].metadata["batch_size"] == 1
-    assert elapsed < 1.5 + 4 * DELAY_S, elapsed
+    assert results[-1].metadata["batch_size"] == 1  # the last frame alone, not 7 at the end
 
 
 async def test_a_bad_frame_is_answered_and_the_stream_goes_on(server: ServiceProcess) -> None:
@@ -220,7 +233,7 @@ async def test_deadlines_drop_queued_frames_before_the_model(server: ServiceProc
     before = server.metrics()
     async with AsyncStereoClient(server.grpc_target, plaintext=True) as client:
         busy = asyncio.ensure_future(client.predict(frame(60)))
-        await asyncio.sleep(0.2)  # frame 60 is in the worker now
+        await wait_batches(server, metric(before, "cfnet_batch_size_count") + 1)  # frame 60 is in the worker now
         # Both expire while queued behind frame 60: the frame's timeout_s and the call's own gRPC deadline.
         late = await asyncio.gather(
             client.predict(frame(61, timeout_s=0.1)), client.predict(frame(62), timeout=0.1), return_exceptions=True
@@ -228,32 +241,33 @@ async def test_deadlines_drop_queued_frames_before_the_model(server: ServiceProc
         assert all(isinstance(e, StereoClientError) and e.code == "DEADLINE_EXCEEDED" for e in late), late
         assert isinstance(late[0], StereoClientError) and late[0].reason == "deadline_exceeded"
         check_maps(await busy, 60)
-        await asyncio.sleep(0.5)
-        assert {60} <= ran(server) and not ({61, 62} & ran(server))
+        # Frame 63 queues after 61 and 62 (one shape, first in first out): had they not been
+        # dropped, they would have run by the time it is answered.
         check_maps(await client.predict(frame(63)), 63)
+        assert {60, 63} <= ran(server) and not ({61, 62} & ran(server))
     after = server.metrics()
     assert metric(after, "cfnet_deadline_expired_total") - metric(before, "cfnet_deadline_expired_total") >= 1
 
 
 async def test_cancelled_call_frees_its_queued_frames(server: ServiceProcess) -> None:
     async with AsyncStereoClient(server.grpc_target, plaintext=True) as client:
+        batches = metric(await asyncio.to_thread(server.metrics), "cfnet_batch_size_count")
         busy = asyncio.ensure_future(client.predict(frame(70)))
-        await asyncio.sleep(0.2)
+        await wait_batches(server, batches + 1)  # frame 70 is in the worker for DELAY_S
 
         async def consume() -> None:
             async for _ in client.stream_predict([frame(i) for i in (71, 72, 73)]):
                 pass
 
         stream = asyncio.ensure_future(consume())
-        await asyncio.sleep(0.1)  # queued behind frame 70
+        await asyncio.to_thread(server.wait_metric, "cfnet_queue_depth", 3)  # queued behind frame 70
         stream.cancel()
         await asyncio.gather(stream, return_exceptions=True)
         check_maps(await busy, 70)
-        await asyncio.sleep(0.6)
-        assert 70 in ran(server) and not ({71, 72, 73} & ran(server))
         samples = server.metrics()
         assert metric(samples, "cfnet_queue_depth") == 0
-        check_maps(await client.predict(frame(74)), 74)
+        check_maps(await client.predict(frame(74)), 74)  # would run after 71-73 had they stayed queued
+        assert {70, 74} <= ran(server) and not ({71, 72, 73} & ran(server))
 
 
 async def test_overload_gets_resource_exhausted_with_retry_hint(server: ServiceProcess) -> None:
@@ -285,7 +299,7 @@ async def test_model_info_matches_http(server: ServiceProcess) -> None:
 
 async def _health(channel: grpc.aio.Channel) -> int:
     stub = health_pb2_grpc.HealthStub(channel)
-    return int((await stub.Check(health_pb2.HealthCheckRequest(service=SERVICE_NAME), timeout=5)).status)
+    return int((await stub.Check(health_pb2.HealthCheckRequest(service=SERVICE_NAME), timeout=30)).status)
 
 
 async def test_killed_worker_gives_unavailable_health_follows_restart(server: ServiceProcess) -> None:
@@ -295,8 +309,9 @@ async def test_killed_worker_gives_unavailable_health_follows_restart(server: Se
     client = AsyncStereoClient(server.grpc_target, plaintext=True, max_attempts=1)
     async with client, grpc.aio.insecure_channel(server.grpc_target) as ch:
         assert await _health(ch) == serving
+        batches = metric(await asyncio.to_thread(server.metrics), "cfnet_batch_size_count")
         job = asyncio.ensure_future(client.predict(frame(90)))
-        await asyncio.sleep(0.25)
+        await wait_batches(server, batches + 1)  # frame 90 is in the worker
         os.kill(old_pid, signal.SIGKILL)
         with pytest.raises(StereoClientError) as info:
             await job
@@ -305,7 +320,7 @@ async def test_killed_worker_gives_unavailable_health_follows_restart(server: Se
         with pytest.raises(StereoClientError) as info:
             await client.predict(frame(91))
         assert info.value.code == "UNAVAILABLE" and info.value.reason == "no_worker_ready"
-        end = time.monotonic() + 60
+        end = time.monotonic() + 180
         while await _health(ch) != serving:
             assert time.monotonic() < end, server.log()
             await asyncio.sleep(0.1)
@@ -333,15 +348,16 @@ async def test_sigterm_finishes_in_flight_calls_then_ends_streams(tmp_path: Path
 
             stream = asyncio.ensure_future(consume())
             unary = asyncio.ensure_future(client.predict(frame(103)))
-            await asyncio.sleep(0.3)
+            # All four frames reached the server (in flight: decoding, queued or running).
+            await asyncio.to_thread(proc.wait_metric, "cfnet_requests_in_flight", 4)
             proc.proc.send_signal(signal.SIGTERM)
             with pytest.raises(StereoClientError) as info:
-                await asyncio.wait_for(stream, 30)
+                await asyncio.wait_for(stream, 120)
             assert info.value.code == "UNAVAILABLE" and info.value.reason == "draining"
             assert [r.frame_id for r in results] == ["f100", "f101", "f102"] and all(r.ok for r in results)
             check_maps(await unary, 103)
             keep_open.set()
-        assert proc.proc.wait(timeout=60) == 0
+        assert proc.proc.wait(timeout=120) == 0
         log = proc.log()
         assert "gRPC health: NOT_SERVING (draining)" in log and "gRPC stopped" in log
     finally:

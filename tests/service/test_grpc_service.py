@@ -16,7 +16,7 @@ from tests.service.helpers import ServiceProcess, load_npz, metric, pair_files, 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServiceProcess]:
     proc = ServiceProcess(
-        tmp_path_factory.mktemp("grpc") / "service.log", max_batch_size="4", max_wait_ms="300", queue_size="16"
+        tmp_path_factory.mktemp("grpc") / "service.log", max_batch_size="4", max_wait_ms="1500", queue_size="16"
     )
     try:
         proc.wait_ready()

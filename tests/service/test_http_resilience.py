@@ -36,13 +36,21 @@ def post(client: httpx.Client, pair: tuple[np.ndarray, np.ndarray], **data: obje
     return client.post("/disparity", files=pair_files(*pair), data={k: str(v) for k, v in data.items()})
 
 
+BATCHES = "cfnet_batch_size_count"  # counted when a batch is handed to a worker
+
+
 def test_overload_gets_429_with_retry_after(server: ServiceProcess) -> None:
     before = server.metrics()
     pairs = [random_pair(64, 64, seed=i) for i in range(8)]
-    with ThreadPoolExecutor(8) as pool:
-        responses = list(pool.map(lambda p: post(server.client, p), pairs))
+    with ThreadPoolExecutor(9) as pool:
+        # The worker is busy with a big frame (seconds) while 8 small ones arrive: the queue
+        # (2) takes two of them, the others are refused, however slow or fast the machine is.
+        busy = pool.submit(post, server.client, random_pair(256, 512, seed=9), timeout_s=120)
+        server.wait_metric(BATCHES, metric(before, BATCHES) + 1)
+        responses = list(pool.map(lambda p: post(server.client, p, timeout_s=120), pairs))
+        assert busy.result().status_code == 200
     statuses = sorted(r.status_code for r in responses)
-    assert set(statuses) <= {200, 429} and statuses.count(200) >= 3 and 429 in statuses, statuses
+    assert set(statuses) <= {200, 429} and statuses.count(200) >= 2 and statuses.count(429) >= 1, statuses
     for r in responses:
         if r.status_code == 429:
             assert r.json()["error"] == "overloaded" and int(r.headers["retry-after"]) >= 1
@@ -56,8 +64,8 @@ def test_expired_deadline_gets_504(server: ServiceProcess) -> None:
     before = server.metrics()
     with ThreadPoolExecutor(2) as pool:
         # Big enough to keep the worker busy for seconds however fast the forward pass gets.
-        busy = pool.submit(post, server.client, random_pair(256, 512, seed=1))
-        time.sleep(0.3)  # the first request is in the worker now
+        busy = pool.submit(post, server.client, random_pair(256, 512, seed=1), timeout_s=120)
+        server.wait_metric(BATCHES, metric(before, BATCHES) + 1)  # the first request is in the worker now
         late = post(server.client, random_pair(64, 64, seed=2), timeout_s=0.3)
         assert late.status_code == 504, late.text
         assert late.json()["error"] == "deadline_exceeded"
@@ -69,19 +77,21 @@ def test_expired_deadline_gets_504(server: ServiceProcess) -> None:
 
 def test_killed_worker_fails_fast_then_the_service_recovers(server: ServiceProcess) -> None:
     (old_pid,) = server.worker_pids()
+    batches = metric(server.metrics(), BATCHES)
     with ThreadPoolExecutor(1) as pool:
-        job = pool.submit(post, server.client, random_pair(256, 512, seed=4))
-        time.sleep(0.5)  # in the worker (a 256x512 forward takes seconds here)
+        job = pool.submit(post, server.client, random_pair(256, 512, seed=4), timeout_s=120)
+        server.wait_metric(BATCHES, batches + 1)  # in the worker (a 256x512 forward takes seconds here)
         killed = time.monotonic()
         os.kill(old_pid, signal.SIGKILL)
-        r = job.result(timeout=30)
+        r = job.result(timeout=120)
     assert r.status_code == 503, r.text
     assert r.json()["error"] == "worker_crashed"
-    assert time.monotonic() - killed < 2.0
+    # Fails at once, not at its deadline (120 s): generous for a busy machine, far below that.
+    assert time.monotonic() - killed < 20.0
     assert server.client.get("/readyz").status_code == 503
     refused = post(server.client, random_pair(64, 64, seed=5))
     assert refused.status_code == 503 and refused.json()["error"] == "no_worker_ready"
-    server.wait_ready(timeout=120)
+    server.wait_ready(timeout=300)
     (new_pid,) = server.worker_pids()
     assert new_pid != old_pid
     assert post(server.client, random_pair(64, 64, seed=6)).status_code == 200
@@ -98,23 +108,27 @@ def test_sigterm_under_load_finishes_every_accepted_request(tmp_path_factory: py
         proc.wait_ready()
         n = 5
         with ThreadPoolExecutor(n) as pool:
-            # Seconds of work each, so that all n are still in flight when SIGTERM arrives.
-            jobs = [pool.submit(post, proc.client, random_pair(192, 384, seed=40 + i)) for i in range(n)]
-            end = time.monotonic() + 30
-            while metric(proc.metrics(), "cfnet_requests_in_flight") < n:
-                assert time.monotonic() < end, "requests were not accepted"
-                time.sleep(0.02)
+            # Seconds of work each, so that all n are still in flight when SIGTERM arrives; the
+            # deadline is the longest allowed, as the batches run one after another.
+            jobs = [
+                pool.submit(post, proc.client, random_pair(192, 384, seed=40 + i), timeout_s=120) for i in range(n)
+            ]
+            proc.wait_metric("cfnet_requests_in_flight", n)
             proc.proc.send_signal(signal.SIGTERM)
-            time.sleep(0.3)
-            with httpx.Client(base_url=proc.url, timeout=5) as fresh:
-                try:
-                    status = fresh.get("/readyz").status_code
-                except httpx.TransportError:
-                    status = None  # no longer listening: also not ready
-                assert status in (None, 503)
-            responses = [job.result(timeout=120) for job in jobs]
+            end = time.monotonic() + 60
+            with httpx.Client(base_url=proc.url, timeout=10) as fresh:
+                while True:  # readiness goes off as soon as the signal is handled
+                    try:
+                        status: int | None = fresh.get("/readyz").status_code
+                    except httpx.TransportError:
+                        status = None  # no longer listening: also not ready
+                    if status in (None, 503):
+                        break
+                    assert status == 200 and time.monotonic() < end, status
+                    time.sleep(0.02)
+            responses = [job.result(timeout=600) for job in jobs]
         assert [r.status_code for r in responses] == [200] * n, [r.text for r in responses]
-        assert proc.proc.wait(timeout=60) == 0
+        assert proc.proc.wait(timeout=120) == 0
         assert "draining" in proc.log()
     finally:
         proc.stop()

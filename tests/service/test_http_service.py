@@ -39,7 +39,7 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServiceProcess]
     proc = ServiceProcess(
         tmp_path_factory.mktemp("http") / "service.log",
         max_batch_size="4",
-        max_wait_ms="400",
+        max_wait_ms="1500",  # generous: the concurrent uploads must meet in one window on a busy machine
         queue_size="16",
         max_image_pixels=str(MAX_PIXELS),
         max_upload_bytes=str(MAX_UPLOAD),
@@ -358,5 +358,7 @@ def test_the_front_end_never_imports_torch(server: ServiceProcess) -> None:
         "             if k.split('.')[0] == 'torch' or k in ('model.predictor', 'model.cfnet'))\n"
         "print(json.dumps(bad))\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=60, check=True)
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=300, check=True
+    )
     assert json.loads(out.stdout) == []
