@@ -58,7 +58,7 @@ lock: .venv/.installed  ## regenerate docker/requirements/*.lock from pyproject.
 	bash docker/requirements/lock.sh
 
 stack-test: .venv/.installed  ## the compose stack end to end (needs a Docker engine and the CPU image)
-	OMP_WAIT_POLICY=PASSIVE $(PY) -m pytest -q -p no:cacheprovider tests/stack
+	CFNET_STACK_TEST=1 OMP_WAIT_POLICY=PASSIVE $(PY) -m pytest -q -s -p no:cacheprovider tests/stack
 
 clean:
 	rm -rf .venv .pytest_cache .mypy_cache .ruff_cache *.egg-info

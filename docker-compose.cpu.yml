@@ -8,8 +8,7 @@ services:
     image: ${CFNET_IMAGE:-cfnet-service:cpu}
     build:
       args:
-        BASE_IMAGE: ${CFNET_BASE_IMAGE:-debian:bookworm-slim}
-        TORCH_INDEX_URL: ${CFNET_TORCH_INDEX_URL:-https://download.pytorch.org/whl/cpu}
+        LOCK: docker/requirements/cpu.lock
         DEVICES: cpu
     environment:
       CFNET_DEVICES: cpu

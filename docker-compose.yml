@@ -3,7 +3,7 @@
 #
 #   deploy/certs/make-dev-certs.sh -n <host name robots use>   # or put your own in deploy/certs/dev
 #   mkdir -p weights && cp <checkpoint> weights/cfnet.ckpt
-#   docker compose up -d
+#   make image-gpu && docker compose up -d
 #
 # CPU-only host:   docker compose -f docker-compose.yml -f docker-compose.cpu.yml up -d
 # N replicas:      CFNET_REPLICAS=N docker compose -f docker-compose.yml -f docker-compose.scale.yml up -d
@@ -23,8 +23,9 @@ services:
       context: .
       dockerfile: docker/Dockerfile
       args:
-        BASE_IMAGE: ${CFNET_BASE_IMAGE:-nvidia/cuda:12.8.1-runtime-ubuntu24.04}
-        TORCH_INDEX_URL: ${CFNET_TORCH_INDEX_URL:-https://download.pytorch.org/whl/cu128}
+        # One Debian base for the CPU and GPU images; the lock picks PyPI's CUDA torch.
+        BASE_IMAGE: ${CFNET_BASE_IMAGE:-debian:bookworm-slim}
+        LOCK: docker/requirements/gpu.lock
         DEVICES: cuda:0
     env_file:
       - path: ./cfnet.env
@@ -56,6 +57,7 @@ services:
     cap_drop: [ALL]
     security_opt:
       - no-new-privileges:true
+    # A replica whose process dies is started again (docker stop / compose stop are not deaths).
     restart: unless-stopped
     # > CFNET_SHUTDOWN_GRACE_S (130 s): SIGTERM drains accepted requests before the kill.
     stop_grace_period: 140s
@@ -68,7 +70,16 @@ services:
     logging: *logging
 
   nginx:
-    image: ${EDGE_NGINX_IMAGE:-nginx:1.28-alpine}
+    # Debian's nginx with the replica watcher (docker/edge/): nginx routes to the replicas whose
+    # /readyz answers 200 and reloads when that set changes.
+    image: ${EDGE_NGINX_IMAGE:-cfnet-edge:bookworm}
+    build:
+      context: .
+      dockerfile: docker/edge/Dockerfile
+      args:
+        BASE_IMAGE: ${CFNET_BASE_IMAGE:-debian:bookworm-slim}
+    # reaps the watcher's children (nginx -t, wget, getent)
+    init: true
     depends_on:
       cfnet:
         condition: service_started
@@ -85,6 +96,8 @@ services:
       EDGE_RUN_DIR: /var/cache/nginx
       EDGE_ACCESS_LOG: /dev/stdout
       EDGE_ERROR_LOG: /dev/stderr
+      EDGE_READY_PORT: "8080"
+      EDGE_WATCH_INTERVAL_S: "1"
     volumes:
       - ./deploy/nginx/nginx.conf.template:/etc/nginx/templates/nginx.conf.template:ro
       # Mutual TLS: EDGE_MTLS=on (robots need a certificate from the fleet CA) or off.

@@ -67,18 +67,20 @@ RUN --mount=type=bind,source=docker/site,target=/site \
     && pip install --require-hashes -r "${LOCK}" \
     && pip check \
     && rm -f /tmp/ca-bundle.pem
-COPY pyproject.toml README.md ./
+# The gRPC stubs from proto/ by the service's own generator (it needs nothing but the standard
+# library and grpcio-tools), with its stamp, so the image never regenerates them; grpcio-tools
+# (in the lock for this step) then leaves the venv. Before the sources: a code change reuses the
+# venv layer.
+COPY proto/ proto/
+COPY service/__init__.py service/proto_gen.py service/
+COPY service/pb/__init__.py service/pb/
+RUN python -m service.proto_gen --force \
+    && pip uninstall -y grpcio-tools
 COPY model/ model/
 COPY service/ service/
-COPY proto/ proto/
-# The gRPC stubs from proto/ by the service's own generator, with its stamp, so the image never
-# regenerates them; grpcio-tools (in the lock for this step) leaves the venv afterwards. The
-# sources are compiled with hash-checked .pyc: the runtime filesystem is read-only, and
+# The sources are compiled with hash-checked .pyc: the runtime filesystem is read-only, and
 # timestamp-checked caches would go stale with the copy's mtimes.
-RUN find service/pb -name '*_pb2*.py*' -delete \
-    && python -m service.proto_gen --force \
-    && python -m service.proto_gen --check \
-    && pip uninstall -y grpcio-tools \
+RUN python -m service.proto_gen --check \
     && python -m compileall -q --invalidation-mode unchecked-hash model service
 
 # ---------------------------------------------------------------- runtime

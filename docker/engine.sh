@@ -48,6 +48,8 @@ install_engine() {
 start() {
     if answers; then
         say "a daemon already answers on $SOCKET ($("$(client)" -H "$SOCKET" version --format '{{.Server.Version}}')); using it"
+        # Not started by this call: `stop` must leave it alone.
+        rm -f "$STARTED"
         return 0
     fi
     install_engine
@@ -75,7 +77,8 @@ stop() {
     [ -s "$STARTED" ] || { say "this script started no daemon; nothing to stop"; return 0; }
     local pid
     pid="$(cat "$STARTED")"
-    if kill -0 "$pid" 2>/dev/null; then
+    # Only that PID, and only while it is still a dockerd (a stale file must not kill another process).
+    if kill -0 "$pid" 2>/dev/null && [ "$(cat "/proc/$pid/comm" 2>/dev/null)" = dockerd ]; then
         say "stopping dockerd $pid"
         kill -TERM "$pid"
         for _ in $(seq 1 60); do kill -0 "$pid" 2>/dev/null || break; sleep 0.5; done

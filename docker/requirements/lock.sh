@@ -5,6 +5,8 @@
 # with uv, for CPython 3.11 (Debian bookworm's python3) on x86-64 manylinux_2_28, with every
 # file's sha256. PyPI has no CPU build of torch for Linux: TORCH_CPU_FIND_LINKS names where it is
 # (default /opt/wheels; elsewhere e.g. https://download.pytorch.org/whl/cpu/torch/).
+#   TORCH_GPU_INDEX  another index for the GPU lock's torch, e.g. https://download.pytorch.org/whl/cu126
+#                 for drivers older than CUDA 13.0's (default: PyPI's build)
 #   LOCK_EXTRAS   the pyproject extras the image serves with (default: service)
 #   UV            the uv binary (default: the project venv's; `make lock` installs it)
 set -euo pipefail
@@ -19,6 +21,9 @@ for e in "${extras[@]}"; do common+=(--extra "$e"); done
 for variant in cpu gpu; do
     extra_args=()
     [ "$variant" = cpu ] && extra_args=(--find-links "$find_links")
+    if [ "$variant" = gpu ] && [ -n "${TORCH_GPU_INDEX:-}" ]; then
+        extra_args=(--extra-index-url "$TORCH_GPU_INDEX" --index-strategy unsafe-best-match)
+    fi
     out="docker/requirements/$variant.lock"
     "$UV" pip compile pyproject.toml "docker/requirements/$variant.in" "${common[@]}" "${extra_args[@]+"${extra_args[@]}"}" \
         -o "$out.tmp"

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import importlib.util
+import json
 import os
 import shutil
 import signal
@@ -425,6 +426,79 @@ def test_mutual_tls_admits_the_robot_and_refuses_the_rest(
             assert caught.value.code() in (grpc.StatusCode.UNAUTHENTICATED, grpc.StatusCode.UNAVAILABLE), caught.value
             if robot is None:  # the TLS handshake succeeded, nginx answers in gRPC terms
                 assert caught.value.code() == grpc.StatusCode.UNAUTHENTICATED, caught.value
+
+
+def _raw_tls(stack: Stack, request: bytes, robot: str | None = "robot-001") -> tuple[int, dict[str, str], bytes]:
+    """Send bytes over TLS to the edge as they are (requests httpx would refuse to make)."""
+    import socket
+
+    raw = socket.create_connection(("127.0.0.1", stack.tls_port), timeout=30)
+    with raw, stack.ssl_context(robot).wrap_socket(raw, server_hostname="localhost") as tls:
+        tls.sendall(request)
+        data = b""
+        while chunk := tls.recv(65536):
+            data += chunk
+    head, _, body = data.partition(b"\r\n\r\n")
+    lines = head.decode("latin-1").split("\r\n")
+    headers = dict(line.split(": ", 1) for line in lines[1:] if ": " in line)
+    return int(lines[0].split()[1]), {k.lower(): v for k, v in headers.items()}, body
+
+
+def test_errors_nginx_makes_itself_are_json_or_grpc_shaped(stack: Stack) -> None:
+    _reload_nginx(stack, mtls=True)
+
+    def json_error(status: int, headers: dict[str, str], body: bytes) -> str:
+        assert headers["content-type"].startswith("application/json"), (status, headers, body)
+        parsed = json.loads(body)
+        assert set(parsed) == {"error", "detail"} and parsed["detail"], parsed
+        return str(parsed["error"])
+
+    # 400: a request line nginx cannot parse
+    status, headers, body = _raw_tls(stack, b"GET /v1/model HTTP/1.1 junk\r\nHost: x\r\n\r\n")
+    assert (status, json_error(status, headers, body)) == (400, "bad_request")
+    # 494: a header larger than nginx's buffers (answered 400)
+    status, headers, body = _raw_tls(
+        stack, b"GET /v1/model HTTP/1.1\r\nHost: x\r\nX-Big: " + b"a" * 40000 + b"\r\nConnection: close\r\n\r\n"
+    )
+    assert (status, json_error(status, headers, body)) == (400, "header_too_large")
+    # 405: TRACE anywhere, POST outside /disparity
+    status, headers, body = _raw_tls(stack, b"TRACE /v1/model HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n")
+    assert (status, json_error(status, headers, body)) == (405, "method_not_allowed")
+    with stack.https("robot-001") as client:
+        post = client.post("/v1/model")
+        assert post.status_code == 405 and post.json()["error"] == "method_not_allowed"
+        assert post.headers["allow"] == "GET, HEAD"
+        missing = client.get("/metrics")
+        assert missing.status_code == 404 and missing.json()["error"] == "not_found"
+    # 413 from the header alone, before any body byte is read
+    status, headers, body = _raw_tls(
+        stack,
+        b"POST /disparity HTTP/1.1\r\nHost: x\r\nContent-Type: multipart/form-data; boundary=b\r\n"
+        + f"Content-Length: {65 * 1024 * 1024}\r\nConnection: close\r\n\r\n".encode(),
+    )
+    assert (status, json_error(status, headers, body)) == (413, "payload_too_large")
+    # 495 / 496: a certificate of another CA, none at all (both 403 in JSON)
+    status, headers, body = _raw_tls(stack, b"GET /readyz HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n", None)
+    assert (status, json_error(status, headers, body)) == (403, "client_certificate_required")
+    try:
+        status, headers, body = _raw_tls(
+            stack, b"GET /readyz HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n", "intruder"
+        )
+    except (ssl.SSLError, OSError):  # refused in the handshake: no HTTP answer at all
+        status = 0
+    if status:
+        assert (status, json_error(status, headers, body)) == (403, "client_certificate_invalid")
+
+    if not HAS_GRPC:
+        return
+    import grpc
+
+    # a gRPC call to a service the edge does not route: nginx's 405, answered UNIMPLEMENTED
+    with stack.grpc_channel("robot-001") as channel:
+        call = channel.unary_unary("/cfnet.v2.Nothing/Here")
+        with pytest.raises(grpc.RpcError) as caught:
+            call(b"", timeout=30)
+        assert caught.value.code() == grpc.StatusCode.UNIMPLEMENTED, caught.value
 
 
 def _prom_query(base: str, query: str) -> dict[tuple[tuple[str, str], ...], float]:

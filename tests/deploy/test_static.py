@@ -63,7 +63,6 @@ SETTINGS = {f"CFNET_{name.upper()}" for name in Settings.model_fields}
 COMPOSE_VARS = {
     "CFNET_IMAGE",
     "CFNET_BASE_IMAGE",
-    "CFNET_TORCH_INDEX_URL",
     "CFNET_WEIGHTS_DIR",
     "CFNET_REPLICAS",
 }
@@ -107,7 +106,10 @@ def test_nginx_template_placeholders_match_compose_and_the_renderer() -> None:
     names = render.placeholders(template)
     compose = yaml.safe_load((REPO / "docker-compose.yml").read_text())
     env = compose["services"]["nginx"]["environment"]
-    assert names == {k for k in env if k.startswith("EDGE_")} == set(render.COMPOSE_NGINX_VALUES)
+    # EDGE_READY_PORT and EDGE_WATCH_INTERVAL_S belong to the edge image's replica watcher
+    watcher = {"EDGE_READY_PORT", "EDGE_WATCH_INTERVAL_S"}
+    assert watcher <= set(env) and all(n in (REPO / "docker" / "edge" / "entrypoint.sh").read_text() for n in watcher)
+    assert names == {k for k in env if k.startswith("EDGE_")} - watcher == set(render.COMPOSE_NGINX_VALUES)
     for name, value in render.COMPOSE_NGINX_VALUES.items():
         assert str(env[name]) == value, name
     assert env["NGINX_ENVSUBST_FILTER"] == "^EDGE_"
@@ -127,6 +129,61 @@ def test_nginx_limits_follow_the_service_settings() -> None:
     compose = yaml.safe_load((REPO / "docker-compose.yml").read_text())
     grace = compose["services"]["cfnet"]["stop_grace_period"]
     assert int(grace.rstrip("s")) > fields["shutdown_grace_s"].default
+
+
+#: Every status nginx itself produces, and the status and gRPC code its JSON / gRPC answer has.
+EDGE_ERRORS = {
+    400: (400, 3),
+    403: (403, 7),
+    404: (404, 12),
+    405: (405, 12),
+    408: (408, 4),
+    413: (413, 8),
+    429: (429, 8),
+    494: (400, 8),
+    495: (403, 16),
+    496: (403, 16),
+    500: (500, 13),
+    502: (503, 14),
+    503: (503, 14),
+    504: (503, 14),
+}
+
+
+def test_every_error_nginx_makes_has_a_json_and_a_grpc_answer() -> None:
+    template = render.NGINX_TEMPLATE.read_text()
+    server = template.split("# ------------------------------------------------------------------ local status")[0]
+    pages = {}
+    for codes, target in re.findall(r"^\s*error_page ([\d ]+) = /_edge/\$cfnet_error_kind/(\w+);", server, re.M):
+        for code in codes.split():
+            pages[int(code)] = target
+    assert set(pages) == set(EDGE_ERRORS)
+    for code, target in pages.items():
+        status, grpc_code = EDGE_ERRORS[code]
+        http = re.search(rf"location = /_edge/http/{target} \{{(.*?)\n        \}}", server, re.S)
+        assert http, target
+        answer = re.search(r"return (\d+) '(\{.*\})\\n';", http.group(1))
+        assert answer and int(answer.group(1)) == status, target
+        body = json.loads(answer.group(2))
+        assert set(body) == {"error", "detail"} and body["error"] and body["detail"], target
+        assert "default_type application/json;" in http.group(1)
+        grpc = re.search(rf"location = /_edge/grpc/{target} \{{(.*?)\n        \}}", server, re.S)
+        assert grpc and f"add_header grpc-status {grpc_code} always;" in grpc.group(1), target
+
+
+def test_retries_cover_connect_timeouts_but_never_a_read_timeout() -> None:
+    template = render.NGINX_TEMPLATE.read_text()
+    disparity = re.search(r"location = /disparity \{(.*?)\n        \}", template, re.S)
+    assert disparity
+    body = disparity.group(1)
+    assert re.search(r"proxy_next_upstream error timeout http_503 non_idempotent;", body)
+    connect = int(re.search(r"proxy_connect_timeout (\d+)s;", body).group(1))  # type: ignore[union-attr]
+    window = int(re.search(r"proxy_next_upstream_timeout (\d+)s;", body).group(1))  # type: ignore[union-attr]
+    read = int(re.search(r"proxy_read_timeout (\d+)s;", body).group(1))  # type: ignore[union-attr]
+    assert 2 * connect <= window < read
+    grpc = re.search(r"location /cfnet\.v1\. \{(.*?)\n        \}", template, re.S)
+    assert grpc and "grpc_next_upstream error timeout non_idempotent;" in grpc.group(1)
+    assert re.search(r"grpc_next_upstream_timeout (\d+)s;", grpc.group(1))
 
 
 def test_render_template_repeats_lines_per_address_and_refuses_gaps() -> None:
