@@ -2,7 +2,9 @@
 
 A service or a script uses :class:`Predictor` without knowing the network's internals. It
 normalises, pads to a multiple of 32 (top and right), runs CFNet under ``torch.inference_mode()``
-on the configured device (optionally with bf16/fp16 autocast on CUDA) and crops back.
+on the configured device and crops back. Precision: fp32 (conformance), bf16 (CUDA autocast; on
+a CPU the mixed-precision fast path of :mod:`model.fast`, only where the CPU has AMX or
+AVX-512-BF16 unless forced), fp16 (CUDA autocast), or auto (bf16 where native, else fp32).
 """
 
 from __future__ import annotations
@@ -20,13 +22,14 @@ from model.cfnet import CFNet, CFNetOutput
 from model.checkpoint import load_checkpoint, load_into
 from model.config import Activation, CFNetConfig
 from model.fast import optimize_for_inference
+from model.precision import cpu_bf16_native, cpu_isa_summary
 from model.preprocess import MIN_SIDE, crop_top_right, pad_top_right, padded_size, to_normalized_tensor
 
 logger = logging.getLogger(__name__)
 
-Precision = Literal["fp32", "bf16", "fp16"]
+Precision = Literal["fp32", "bf16", "fp16", "auto"]
 
-__all__ = ["MIN_SIDE", "InputError", "Prediction", "Predictor", "PredictorConfig"]
+__all__ = ["MIN_SIDE", "InputError", "Prediction", "Predictor", "PredictorConfig", "resolve_precision"]
 
 
 class InputError(ValueError):
@@ -51,13 +54,14 @@ class PredictorConfig:
     seed: int = 0
     num_threads: int | None = None
     optimize: bool = True
+    force_precision: bool = False
 
     def __post_init__(self) -> None:
         CFNetConfig(self.max_disparity or 256, self.activation or "mish")  # validates both
-        if self.precision not in ("fp32", "bf16", "fp16"):
-            raise ValueError(f"precision must be fp32, bf16 or fp16, got {self.precision!r}")
-        if self.precision != "fp32" and not self.device.startswith("cuda"):
-            raise ValueError(f"precision {self.precision} needs a CUDA device (autocast), got {self.device!r}")
+        if self.precision not in ("fp32", "bf16", "fp16", "auto"):
+            raise ValueError(f"precision must be fp32, bf16, fp16 or auto, got {self.precision!r}")
+        if self.precision == "fp16" and not self.device.startswith("cuda"):
+            raise ValueError(f"precision fp16 needs a CUDA device (on a CPU use bf16), got {self.device!r}")
         if self.checkpoint is None and not self.allow_random_weights:
             raise ValueError("no checkpoint given: pass one, or allow_random_weights=True for tests and benchmarks")
         if self.num_threads is not None and self.num_threads < 1:
@@ -146,7 +150,23 @@ class Predictor:
         self.network = model.to(self.device).eval()
         for p in self.network.parameters():
             p.requires_grad_(False)
-        self.model: CFNet = optimize_for_inference(self.network) if config.optimize else self.network
+        #: the precision that runs, and why it differs from the one asked for (None when it does not)
+        self.precision, self.precision_note = resolve_precision(
+            config.precision, self.device, force=config.force_precision
+        )
+        if self.precision_note:
+            logger.warning("%s", self.precision_note)
+        cpu_bf16 = self.device == "cpu" and self.precision == "bf16"
+        if cpu_bf16:
+            # bf16 keeps fp32's exponent range, denormals included; flushing them (FTZ/DAZ) only
+            # changes values below 1.2e-38 and keeps oneDNN's kernels off their slow path
+            torch.set_flush_denormal(True)
+        if config.optimize:
+            dtype = torch.bfloat16 if cpu_bf16 else torch.float32
+            self.model: CFNet = optimize_for_inference(self.network, dtype)
+        else:
+            self.model = self.network
+        logger.info("CFNet runs on %s in %s%s", self.device, self.precision, " (fast path)" if config.optimize else "")
 
     @staticmethod
     def padded_shape(h: int, w: int) -> tuple[int, int]:
@@ -154,10 +174,10 @@ class Predictor:
         return padded_size(h), padded_size(w)
 
     def _autocast(self) -> contextlib.AbstractContextManager[None]:
-        if self.config.precision == "fp32":
-            return contextlib.nullcontext()
-        dtype = torch.bfloat16 if self.config.precision == "bf16" else torch.float16
-        return torch.autocast(device_type="cuda", dtype=dtype)
+        if self.precision == "fp32" or (self.device == "cpu" and self.config.optimize):
+            return contextlib.nullcontext()  # the CPU fast path casts per layer itself
+        dtype = torch.bfloat16 if self.precision == "bf16" else torch.float16
+        return torch.autocast(device_type=torch.device(self.device).type, dtype=dtype)
 
     def _forward(self, left: torch.Tensor, right: torch.Tensor) -> list[torch.Tensor]:
         """Padded normalised B×3×H×W tensors → the six float32 maps on the CPU, uncropped."""
@@ -217,6 +237,32 @@ class Predictor:
             Prediction(*[crop_top_right(m[i], pad).numpy().astype(np.float32, copy=False) for m in maps])
             for i, pad in enumerate(pads)
         ]
+
+
+def resolve_precision(asked: str, device: str, force: bool = False) -> tuple[str, str | None]:
+    """The precision a predictor runs in on ``device``, and a note when it is not the one asked for.
+
+    * fp32 and fp16 run as asked (fp16 is refused on a CPU by :class:`PredictorConfig`);
+    * bf16 on a CPU runs only where the CPU has AMX or AVX-512-BF16: elsewhere oneDNN emulates it
+      with conversions around fp32 arithmetic, slower than fp32, so fp32 runs instead, unless
+      ``force``; bf16 on a GPU runs where CUDA supports it;
+    * auto is bf16 where the device runs it natively (AMX / AVX-512-BF16 CPUs, bf16 GPUs), else fp32.
+      On an AMX CPU bf16 is 2-3× faster than fp32 and kept the motorcycle EPE within 0.01 px
+      (README, "bf16 on CPUs"); fp32 stays the default because conformance is defined in fp32.
+    """
+    if asked in ("fp32", "fp16"):
+        return asked, None
+    on_gpu = torch.device(device).type == "cuda"
+    native = bool(torch.cuda.is_bf16_supported()) if on_gpu else cpu_bf16_native()
+    if asked == "auto":
+        return ("bf16", None) if native else ("fp32", f"precision auto: no native bf16 on {device}, running fp32")
+    if native or force:
+        note = None if native else f"bf16 forced on {device} without native support ({cpu_isa_summary()}): emulated"
+        return "bf16", note
+    return "fp32", (
+        f"precision bf16 asked for, but this CPU has no AMX or AVX-512-BF16 ({cpu_isa_summary()}): emulated bf16 "
+        "is slower than fp32, so fp32 runs (force_precision to insist)"
+    )
 
 
 def _fields(o: CFNetOutput) -> Iterator[torch.Tensor]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import sys
 from pathlib import Path
 
@@ -104,3 +105,119 @@ def test_optimized_network_passes_the_authors_fixture(shared_dir: Path) -> None:
     for stats in report["cases"].values():
         assert stats["out0_disp_s2_final"]["frac_gt_0.05"] <= 0.005, stats
         assert stats["out2_disp_s4"]["max_abs"] <= 1e-2, stats
+
+
+# ----------------------------------------------------------------------------- bf16 on CPUs
+
+needs_native_bf16 = pytest.mark.skipif(
+    not __import__("model.precision", fromlist=["x"]).cpu_bf16_native(),
+    reason="this CPU has no AMX / AVX-512-BF16 (the bf16 fast path would be emulated)",
+)
+
+
+def test_bf16_fast_path_layout_and_precision_policy() -> None:
+    torch.manual_seed(0)
+    net = CFNet(CFNetConfig(max_disparity=64, activation="relu")).eval()
+    fast = optimize_for_inference(net, torch.bfloat16)
+    convs = [m for m in fast.modules() if isinstance(m, FusedConv)]
+    heads_last = {id(h[len(h) - 1]) for n, h in fast.named_children() if "classif" in n}
+    # every conv computes in bf16 except the score convs at the end of the output heads
+    assert len(heads_last) == 9
+    for m in convs:
+        assert m.weight.dtype == (torch.float32 if id(m) in heads_last else torch.bfloat16)
+    assert sum(m.post_op == "relu" for m in convs) > 50  # ReLU runs as a oneDNN post-op
+    # no ReLU is left right after a conv in a Sequential (those left follow residual additions)
+    from model.fast import _last_conv
+
+    for m in fast.modules():
+        if isinstance(m, nn.Sequential):
+            kids = list(m.children())
+            assert not any(
+                isinstance(b, nn.ReLU) and _last_conv(a) is not None for a, b in itertools.pairwise(kids)
+            )
+    x = torch.randn(1, 3, 64, 128)
+    with torch.inference_mode():
+        out = fast.infer(x, x.roll(-3, -1))
+    # the maps that leave the network are fp32 (soft-argmin, variance and upsampling ran in fp32)
+    assert all(t.dtype == torch.float32 for t in (out.disparity, out.uncertainty, out.disparity_s4))
+    with pytest.raises(ValueError, match="float32 or bfloat16"):
+        optimize_for_inference(net, torch.float16)
+
+
+def test_channels_last_cascade_volume_equals_the_reference() -> None:
+    from model import cost_volume as cv
+    from model.fast import cascade_volume_channels_last
+
+    g = torch.Generator().manual_seed(3)
+    B, H, W = 2, 16, 40
+    lg, rg = (torch.randn(B, 80, H, W, generator=g).contiguous(memory_format=torch.channels_last) for _ in range(2))
+    lc, rc = torch.randn(B, 6, H, W, generator=g), torch.randn(B, 6, H, W, generator=g)
+    # integer planes reaching past both image borders, so the zero-row masking is exercised
+    samples = torch.randint(-3, 50, (B, 12, H, W), generator=g).float().sort(1).values
+    ref = cv.build_cascade_volume(lg, rg, lc, rc, samples, 20)
+    got = cascade_volume_channels_last(lg, rg, lc, rc, samples, 20)
+    assert got.shape == ref.shape and got.is_contiguous(memory_format=torch.channels_last_3d)
+    assert torch.allclose(got, ref, atol=1e-6, rtol=0)
+    assert (ref[:, 20 + 6 : 20 + 12] == 0).float().mean() > 0.05  # some warps fell outside
+    half = cascade_volume_channels_last(lg, rg, lc, rc, samples, 20, out_dtype=torch.bfloat16)
+    assert half.dtype == torch.bfloat16 and torch.allclose(half.float(), ref, atol=0.02, rtol=0.01)
+
+
+@needs_native_bf16
+def test_bf16_fast_path_keeps_the_real_pair_within_the_stated_accuracy() -> None:
+    """Shipped weights on the motorcycle pair at half size: bf16 EPE within 0.05 px of fp32."""
+    from model.checkpoint import load_checkpoint, load_into
+    from model.data.datasets import MotorcycleDataset
+    from model.metrics import error_counts
+    from model.preprocess import crop_top_right, pad_top_right, to_normalized_tensor
+
+    ck = load_checkpoint("weights/cfnet_synthetic.fp16.pt")
+    meta = ck.extra["cfnet"]
+    net = CFNet(CFNetConfig(int(meta["trained_max_disparity"]), meta["activation"])).eval()
+    load_into(net, ck.state_dict)
+    s = MotorcycleDataset(scale=0.5)[0]
+    lp, pad = pad_top_right(to_normalized_tensor(s.left[None]))
+    rp, _ = pad_top_right(to_normalized_tensor(s.right[None]))
+    maps = {}
+    for dtype in (torch.float32, torch.bfloat16):
+        with torch.inference_mode():
+            out = optimize_for_inference(net, dtype).infer(lp, rp)
+        maps[dtype] = crop_top_right(out.disparity, pad)[0].numpy()
+    assert s.disparity is not None
+    valid = s.disparity > 0
+    epe = {k: error_counts(v, s.disparity, valid).metrics()["epe"] for k, v in maps.items()}
+    delta = np.abs(maps[torch.bfloat16] - maps[torch.float32])
+    assert abs(epe[torch.bfloat16] - epe[torch.float32]) < 0.05, epe
+    assert float(delta.mean()) < 0.5 and float((delta > 1).mean()) < 0.1, (delta.mean(), (delta > 1).mean())
+
+
+def test_bf16_falls_back_to_fp32_without_native_support(monkeypatch: pytest.MonkeyPatch) -> None:
+    from model.predictor import Predictor, PredictorConfig, resolve_precision
+
+    assert resolve_precision("fp32", "cpu") == ("fp32", None)
+    # oneDNN capped below bf16 (its own variable): the detection follows it
+    monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "AVX2")
+    precision, note = resolve_precision("bf16", "cpu")
+    assert precision == "fp32" and note is not None and "slower than fp32" in note
+    assert resolve_precision("auto", "cpu")[0] == "fp32"
+    forced, why = resolve_precision("bf16", "cpu", force=True)
+    assert forced == "bf16" and why is not None and "emulated" in why
+    p = Predictor(PredictorConfig(max_disparity=64, precision="bf16", allow_random_weights=True, num_threads=1))
+    assert p.precision == "fp32" and p.precision_note
+    assert all(m.weight.dtype == torch.float32 for m in p.model.modules() if isinstance(m, FusedConv))
+    with pytest.raises(ValueError, match="fp16 needs a CUDA device"):
+        PredictorConfig(precision="fp16", allow_random_weights=True)
+
+
+@needs_native_bf16
+def test_predictor_runs_bf16_where_native() -> None:
+    from model.predictor import Predictor, PredictorConfig
+
+    for asked in ("bf16", "auto"):
+        p = Predictor(PredictorConfig(max_disparity=64, precision=asked, allow_random_weights=True, num_threads=1))
+        assert p.precision == "bf16" and p.precision_note is None
+        rng = np.random.default_rng(0)
+        left = rng.integers(0, 256, (70, 100, 3), dtype=np.uint8)
+        out = p.predict(left, np.roll(left, -2, axis=1))
+        assert out.disparity.shape == (70, 100) and out.disparity.dtype == np.float32
+        assert np.isfinite(out.uncertainty).all()
