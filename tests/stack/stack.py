@@ -89,6 +89,8 @@ class Stack:
     env: dict[str, str] = field(default_factory=dict)
     edge_port: int = 0
     prometheus_port: int = 0
+    #: Image tags the test made (the rollout's new tag): removed with the stack.
+    tags: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         docker, compose = docker_binary(), compose_argv()
@@ -165,6 +167,9 @@ class Stack:
 
     def down(self) -> None:
         self.run([*self.compose_cmd, "down", "-v", "--remove-orphans", "-t", "20"], check=False, timeout=300)
+        if self.tags:
+            self.run([self.docker, "rmi", *self.tags], check=False)
+            self.tags.clear()
 
     def logs(self, service: str, tail: int = 40) -> str:
         done = self.run([*self.compose_cmd, "logs", "--no-color", "--tail", str(tail), service], check=False)

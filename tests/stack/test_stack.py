@@ -222,6 +222,7 @@ def test_stop_upgrade_kill_crash_rate_limit_and_all_down_under_load(stack: Stack
 
         # ---- rolling upgrade of both replicas to a new image tag: 0 failed
         new_tag = f"{IMAGE}-rollout-{os.getpid()}"
+        stack.tags.append(new_tag)
         stack.run([stack.docker, "build", "-q", "-t", new_tag, "-"],
                   input=f"FROM {IMAGE}\nLABEL org.cfnet.rollout={os.getpid()}\n".encode())  # fmt: skip
         new_id = stack.docker_cmd("image", "inspect", "-f", "{{.Id}}", new_tag).strip()
