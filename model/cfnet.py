@@ -13,6 +13,7 @@ Stage naming follows the code (ARCHITECTURE.md §1): s4 = 1/8, s3 = 1/4, s2 = 1/
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -22,7 +23,7 @@ from torch import nn
 from model import cost_volume as cv
 from model.config import CFNetConfig
 from model.feature import FeatureExtraction
-from model.layers import Hourglass3d, HourglassUp, conv3d_pair, output_head
+from model.layers import Hourglass3d, HourglassUp, Mish, conv3d_pair, output_head
 
 
 @dataclass(frozen=True)
@@ -115,6 +116,12 @@ class CFNet(nn.Module):
         # Run the siamese extractor once on both images (set by model.fast for inference; the
         # reference makes two calls, which is what training and the exact path do).
         self.batch_siamese = False
+        # Build the volumes and the SPP from operations that an exporter traces with symbolic sizes
+        # (see set_export_friendly); off by default: the reference op sequence.
+        self.export_friendly = False
+        # Builds the cascade volumes; None: the reference op order (cost_volume.build_cascade_volume).
+        # model.fast sets a channels-last builder with the same values for inference.
+        self.cascade_volume: Callable[..., torch.Tensor] | None = None
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
@@ -132,6 +139,20 @@ class CFNet(nn.Module):
         for p in (self.gamma_s3, self.beta_s3, self.gamma_s2, self.beta_s2):
             nn.init.zeros_(p)
 
+    def set_export_friendly(self, enabled: bool = True) -> None:
+        """Switch to the exporter-friendly forms of the dense volumes, the warp and the SPP.
+
+        Same function (the volumes are the same values, the SPP pools by reshape + mean, Mish is
+        written with one exponential), built from operations whose shapes follow the input
+        symbolically, so that ``torch.export`` traces one graph for every batch and size.
+        model.export uses it; inference and training need not.
+        """
+        self.export_friendly = enabled
+        self.feature_extraction.pyramid_pooling.export_friendly = enabled
+        for m in self.modules():
+            if isinstance(m, Mish):
+                m.one_exp = enabled
+
     # ------------------------------------------------------------------ stages
 
     @staticmethod
@@ -139,7 +160,9 @@ class CFNet(nn.Module):
         """Raise ValueError unless left/right are equal B×3×H×W with H, W multiples of 32, ≥ 64."""
         if left.dim() != 4 or left.shape[1] != 3 or left.shape != right.shape:
             raise ValueError(f"expected two equal B×3×H×W tensors, got {tuple(left.shape)} and {tuple(right.shape)}")
-        h, w = int(left.shape[2]), int(left.shape[3])
+        # No int(): under torch.export these are symbolic sizes declared as multiples of 32 ≥ 64,
+        # for which both tests are decided without specialising the graph to one size.
+        h, w = left.shape[2], left.shape[3]
         if h % 32 or w % 32 or h < 64 or w < 64:
             raise ValueError(f"H and W must be multiples of 32 and at least 64, got {h}×{w}")
 
@@ -149,9 +172,11 @@ class CFNet(nn.Module):
         """Fused dense volumes at 1/8, 1/16, 1/32 → (cost0_4, out1_4, logits, d̂ B×1×h×w, σ B×1×h×w)."""
         D, g = self.config.max_disparity, self.config.num_groups
         volumes = []
+        gwc_volume = cv.build_gwc_volume_gather if self.export_friendly else cv.build_gwc_volume
+        concat_volume = cv.build_concat_volume_gather if self.export_friendly else cv.build_concat_volume
         for k, scale in ((4, 8), (5, 16), (6, 32)):
-            gwc = cv.build_gwc_volume(fl[f"gw{k}"], fr[f"gw{k}"], D // scale, g)
-            cat = cv.build_concat_volume(fl[f"concat_feature{k}"], fr[f"concat_feature{k}"], D // scale)
+            gwc = gwc_volume(fl[f"gw{k}"], fr[f"gw{k}"], D // scale, g)
+            cat = concat_volume(fl[f"concat_feature{k}"], fr[f"concat_feature{k}"], D // scale)
             volumes.append(torch.cat((gwc, cat), 1))  # B×64×D/s×H/s×W/s, gwc first
         cost0_4 = self.dres0(volumes[0])
         cost0_4 = self.dres1(cost0_4) + cost0_4
@@ -195,9 +220,11 @@ class CFNet(nn.Module):
         lo, hi = cv.generate_search_range(n + 1, lo, hi, self.config.max_disparity // (2**level) - 1)
         samples = cv.disparity_samples(lo, hi, n)  # B×(n+2)×h×w integer planes
         k = level + 1  # feature names count from 1 at full resolution: gw3 is 1/4, gw2 is 1/2
-        volume = cv.build_cascade_volume(
-            fl[f"gw{k}"], fr[f"gw{k}"], fl[f"concat_feature{k}"], fr[f"concat_feature{k}"], samples, groups
-        )
+        feats = (fl[f"gw{k}"], fr[f"gw{k}"], fl[f"concat_feature{k}"], fr[f"concat_feature{k}"], samples, groups)
+        if self.cascade_volume is not None:
+            volume = self.cascade_volume(*feats)
+        else:
+            volume = cv.build_cascade_volume(*feats, gather=self.export_friendly)
         cost0 = pre(volume)
         cost0 = res(cost0) + cost0
         out1 = hg1(cost0)
@@ -228,7 +255,7 @@ class CFNet(nn.Module):
         Returns (cost0_4, out1_4, d̂_s4, σ_s4, s3, s2); each stage's range comes from the previous
         stage's detached disparity and its standard deviation.
         """
-        H, W = int(left.shape[2]), int(left.shape[3])
+        H, W = left.shape[2], left.shape[3]  # symbolic under torch.export
         fl, fr = self._features(left, right)
         cost0_4, out1_4, _, d4, s4 = self._stage_s4(fl, fr)
         st3 = self._cascade(d4.detach(), s4, self.gamma_s3, self.beta_s3, fl, fr, 2, (H // 4, W // 4))
@@ -243,7 +270,7 @@ class CFNet(nn.Module):
         Runs only what the eval outputs need (the training-only heads are skipped, as in the
         reference's eval branch). Call under ``torch.inference_mode()`` with the module in eval mode.
         """
-        H, W = int(left.shape[2]), int(left.shape[3])
+        H, W = left.shape[2], left.shape[3]  # symbolic under torch.export
         _, _, d4, s4, st3, st2 = self._stages(left, right)
         full = (H, W)
         return CFNetOutput(
@@ -260,7 +287,7 @@ class CFNet(nn.Module):
 
         Order: pred0_4, pred1_4, pred2_s4, pred0_s3, predmid_s3, pred1_s3, pred0_s2, predmid_s2, pred1_s2.
         """
-        H, W = int(left.shape[2]), int(left.shape[3])
+        H, W = left.shape[2], left.shape[3]  # symbolic under torch.export
         D = self.config.max_disparity
         cost0_4, out1_4, d4, _, st3, st2 = self._stages(left, right)
 

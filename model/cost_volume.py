@@ -139,7 +139,7 @@ def warp_right(
     left_exp = left.unsqueeze(2).expand(B, C, N, H, W)
     warped = torch.gather(right_exp, dim=4, index=index)
     invalid = ((src < 0) | (src > W - 1)).unsqueeze(1)
-    warped = warped.masked_fill(invalid, 0.0)
+    warped.masked_fill_(invalid, 0.0)  # in place: gather's result is ours, and a copy is the warp's largest cost
     return warped, left_exp
 
 
@@ -148,7 +148,9 @@ def groupwise_correlation_5d(fea1: torch.Tensor, fea2: torch.Tensor, num_groups:
     B, C, N, H, W = fea1.shape
     if C % num_groups != 0:
         raise ValueError(f"{C} channels do not split into {num_groups} groups")
-    return (fea1 * fea2).view([B, num_groups, C // num_groups, N, H, W]).mean(dim=2)
+    # contiguous() is a no-op for the reference warp; the gather warp gives a permuted view, and the
+    # group mean must sum the channels in the same order either way.
+    return (fea1 * fea2).contiguous().view([B, num_groups, C // num_groups, N, H, W]).mean(dim=2)
 
 
 def build_cascade_volume(
@@ -158,14 +160,96 @@ def build_cascade_volume(
     right_cat: torch.Tensor,
     samples: torch.Tensor,
     num_groups: int,
+    gather: bool = False,
 ) -> torch.Tensor:
     """Cascade volume [gwc (G) | left concat | warped right concat | d_n] (§5.6).
 
     left_gw, right_gw: B×Cg×H×W; left_cat, right_cat: B×Cc×H×W; samples: B×N×H×W.
-    Returns B×(G + 2·Cc + 1)×N×H×W.
+    Returns B×(G + 2·Cc + 1)×N×H×W. ``gather`` warps with :func:`warp_right_gather` (same values).
     """
-    warped_cat, left_cat_exp = warp_right(left_cat, right_cat, samples)
+    warp = warp_right_gather if gather else warp_right
+    warped_cat, left_cat_exp = warp(left_cat, right_cat, samples)
     concat = torch.cat((left_cat_exp, warped_cat), dim=1)
-    warped_gw, left_gw_exp = warp_right(left_gw, right_gw, samples)
+    warped_gw, left_gw_exp = warp(left_gw, right_gw, samples)
     gwc = groupwise_correlation_5d(left_gw_exp, warped_gw, num_groups)
     return torch.cat((gwc, concat, samples.unsqueeze(1)), dim=1)
+
+
+# --------------------------------------------------------------------------- exporter-friendly forms
+#
+# The functions below compute the same volumes as the ones above with operations whose shapes follow
+# the input symbolically: no Python loop that stops at the map width, no in-place slice assignment,
+# no gather index expanded over the channels. ``torch.export`` (and so ``torch.onnx.export``) can
+# trace them with a dynamic batch, height and width; ONNX runtimes get one Gather per volume
+# instead of an int64 index the size of the whole volume. CFNet uses them when its
+# ``export_friendly`` flag is set (model.export sets it); tests/model/test_cost_volume.py checks
+# them against the reference forms above.
+
+
+def gather_columns(features: torch.Tensor, source: torch.Tensor) -> torch.Tensor:
+    """Read ``features`` at integer columns: out[b,c,n,y,x] = features[b,c,y,source[b,n,y,x]].
+
+    features: B×C×H×W; source: B×N×H×W integer-valued, already clamped into [0, W−1].
+    Returns B×C×N×H×W (a permuted view, channels innermost in memory).
+    The read is one row gather on a (B·H·W)×C table, so the index is B×N×H×W, not B×C×N×H×W.
+    """
+    B, C, H, W = features.shape
+    N = source.shape[1]
+    rows = torch.arange(B, device=features.device).view(B, 1, 1, 1) * H + torch.arange(
+        H, device=features.device
+    ).view(1, 1, H, 1)  # B×1×H×1: index of the row (b, y)
+    flat_index = (rows * W + source.long()).reshape(-1)  # B·N·H·W
+    table = features.permute(0, 2, 3, 1).reshape(B * H * W, C)
+    return table.index_select(0, flat_index).reshape(B, N, H, W, C).permute(0, 4, 1, 2, 3)
+
+
+def warp_right_gather(
+    left: torch.Tensor, right: torch.Tensor, samples: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`warp_right` as a row gather: the same values (pure copies), exporter-friendly.
+
+    left, right: B×C×H×W; samples: B×N×H×W integer-valued and ≥ 0 (as the cascade's planes are).
+    Returns (warped_right, left_expanded), both B×C×N×H×W.
+    """
+    B, C, H, W = right.shape
+    N = samples.shape[1]
+    x = torch.arange(W, device=left.device).to(samples.dtype).view(1, 1, 1, W)
+    src = x - samples  # B×N×H×W
+    # x − d ≤ x ≤ W−1 for d ≥ 0, so the reference's upper clamp is a no-op; the lower one is not.
+    index = torch.clamp(src, min=0)
+    warped = gather_columns(right, index)
+    warped = warped.masked_fill((src < 0).unsqueeze(1), 0.0)
+    return warped, left.unsqueeze(2).expand(B, C, N, H, W)
+
+
+def _dense_planes(left: torch.Tensor, num_disp: int) -> torch.Tensor:
+    """Planes d = 0 … num_disp−1 as a B×num_disp×H×W float tensor (the dense volumes' 'samples')."""
+    B, _, H, W = left.shape
+    d = torch.arange(num_disp, device=left.device).to(left.dtype).view(1, num_disp, 1, 1)
+    return d.expand(B, num_disp, H, W)
+
+
+def build_gwc_volume_gather(left: torch.Tensor, right: torch.Tensor, num_disp: int, num_groups: int) -> torch.Tensor:
+    """:func:`build_gwc_volume` from one column gather. left, right: B×C×H×W → B×G×D×H×W.
+
+    The right features read at x − d are zero where x < d, so the products (and the group means)
+    are zero there as in the reference; planes d ≥ W are all zero.
+    """
+    warped, left_exp = warp_right_gather(left, right, _dense_planes(left, num_disp))
+    B, C, D, H, W = warped.shape
+    # contiguous in the reference layout first, so the group mean sums its channels in the same order
+    prod = (left_exp * warped).contiguous()
+    return prod.view(B, num_groups, C // num_groups, D, H, W).mean(dim=2)
+
+
+def build_concat_volume_gather(left: torch.Tensor, right: torch.Tensor, num_disp: int) -> torch.Tensor:
+    """:func:`build_concat_volume` from one column gather. left, right: B×C×H×W → B×2C×D×H×W.
+
+    Both halves are zero where x < d (the right half because the gather reads outside the map).
+    """
+    planes = _dense_planes(left, num_disp)
+    warped, left_exp = warp_right_gather(left, right, planes)
+    W = left.shape[3]
+    x = torch.arange(W, device=left.device).to(left.dtype).view(1, 1, 1, 1, W)
+    left_masked = left_exp.masked_fill(x < planes.unsqueeze(1), 0.0)
+    return torch.cat((left_masked, warped), dim=1).contiguous()

@@ -15,6 +15,9 @@ from torch import nn
 
 from model.config import Activation
 
+#: A size: a plain int, or a ``torch.SymInt`` while ``torch.export`` traces with dynamic shapes.
+SymIntLike = int | torch.SymInt
+
 
 def mish(x: torch.Tensor) -> torch.Tensor:
     """Mish written as the reference writes it (``x * tanh(softplus(x))``).
@@ -25,11 +28,29 @@ def mish(x: torch.Tensor) -> torch.Tensor:
     return x * torch.tanh(F.softplus(x))
 
 
+def mish_one_exp(x: torch.Tensor) -> torch.Tensor:
+    """Mish through one exponential: tanh(log(1 + eˣ)) = n / (n + 2) with n = eˣ(eˣ + 2).
+
+    The same function. Exported graphs use it (``Mish.one_exp``): ONNX Runtime's Softplus and
+    Tanh kernels are approximations (max error 2.2e-6 on N(0, 4²) inputs, against 0.7e-6 for
+    PyTorch's formula), its Exp is closer (1.4e-6), and on the authors' fixture this removes the
+    integer-plane flips that ONNX Runtime's Softplus/Tanh rounding caused (docs/export.md). Above
+    20 the result is x, as softplus's threshold makes it in the reference (and eˣ stays finite).
+    """
+    e = torch.exp(torch.clamp(x, max=20.0))
+    n = e * (e + 2.0)
+    return torch.where(x > 20.0, x, x * n / (n + 2.0))
+
+
 class Mish(nn.Module):
-    """Module form of :func:`mish` (no parameters)."""
+    """Module form of :func:`mish` (no parameters); :func:`mish_one_exp` when ``one_exp`` is set."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.one_exp = False  # set by CFNet.set_export_friendly
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return mish(x)
+        return mish_one_exp(x) if self.one_exp else mish(x)
 
 
 def make_act(activation: Activation) -> nn.Module:
@@ -109,6 +130,32 @@ def spp_windows(h: int, w: int) -> list[tuple[int, int]]:
     return sizes[::-1]
 
 
+def spp_windows_symbolic(h: SymIntLike, w: SymIntLike) -> list[tuple[SymIntLike, SymIntLike]]:
+    """:func:`spp_windows` in integer arithmetic only, so it also runs on ``torch.export``'s symbolic sizes.
+
+    linspace(2, m, 4) at j = 0…3 is 2 + j·(m−2)/3, and its floor is 2 + (j·(m−2)) // 3 exactly (the
+    fractional part j·r/3 of a non-integer is at least 1/3 from an integer, far above float
+    rounding); int(h / p) is h // p for positive integers. tests/model/test_cfnet.py checks both
+    forms agree on every map up to 96×96. The caller guarantees min(h, w) ≥ 2.
+    """
+    m = torch.sym_min(h, w)
+    ps = [2 + (j * (m - 2)) // 3 for j in range(4)]
+    return [(h // p, w // p) for p in ps][::-1]
+
+
+def avg_pool_by_reshape(x: torch.Tensor, kh: SymIntLike, kw: SymIntLike) -> torch.Tensor:
+    """``F.avg_pool2d(x, (kh, kw), stride=(kh, kw))`` (no padding, floor mode) for a window that may be symbolic.
+
+    ONNX's AveragePool takes its window as a constant attribute; here the window follows the input
+    size, so the pooled cells are a reshape of the covered block followed by a mean.
+    x: B×C×h×w → B×C×(h // kh)×(w // kw). Same values up to the summation order of each cell.
+    """
+    B, C, h, w = x.shape
+    oh, ow = h // kh, w // kw
+    block = x.narrow(2, 0, oh * kh).narrow(3, 0, ow * kw)  # the rows and columns the windows cover
+    return block.reshape(B, C, oh, kh, ow, kw).mean(dim=(3, 5))
+
+
 class PyramidPooling(nn.Module):
     """Size-dependent SPP with sum fusion (HSMNet "icnet" mode): act((x + Σ 0.25·path_j) / 2).
 
@@ -119,12 +166,20 @@ class PyramidPooling(nn.Module):
         super().__init__()
         self.path_module_list = nn.ModuleList([ConvBNAct(channels, activation) for _ in range(4)])
         self.merge_act = make_act(activation)  # parameter-free: adds no state_dict keys
+        # Set by model.export: windows from symbolic sizes, pooling by reshape + mean (same values up
+        # to the summation order), so that one exported graph serves every input size.
+        self.export_friendly = False
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        h, w = int(x.shape[2]), int(x.shape[3])
+        h, w = x.shape[2], x.shape[3]
         pp_sum = x
-        for window, module in zip(spp_windows(h, w), self.path_module_list, strict=True):
-            out = F.avg_pool2d(x, window, stride=window, padding=0)
+        for j, module in enumerate(self.path_module_list):
+            if self.export_friendly:
+                kh, kw = spp_windows_symbolic(h, w)[j]
+                out = avg_pool_by_reshape(x, kh, kw)
+            else:
+                window = spp_windows(int(h), int(w))[j]
+                out = F.avg_pool2d(x, window, stride=window, padding=0)
             out = module(out)
             out = F.interpolate(out, size=(h, w), mode="bilinear", align_corners=False)
             pp_sum = pp_sum + 0.25 * out
