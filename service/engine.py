@@ -201,6 +201,8 @@ class Engine:
             log_level=s.log_level,
             log_format=s.log_format,
             predictor_module=self._predictor_module,
+            backend=s.backend,
+            model_file=None if s.model_file is None else str(s.model_file),
         )
 
     async def start(self) -> None:
@@ -520,9 +522,12 @@ class Engine:
             "max_disparity": loaded[0].get("max_disparity", s.max_disparity) if loaded else s.max_disparity,
             "activation": loaded[0].get("activation", s.activation) if loaded else s.activation,
             "precision": s.precision,
+            "backend": s.backend,
+            "model_file": None if s.model_file is None else str(s.model_file),
             "weights_id": weights_id,
-            "random_weights": s.checkpoint is None,
-            "checkpoint": None if s.checkpoint is None else str(s.checkpoint),
+            # what a loaded worker reports (an exported model file says whether its weights are random)
+            "random_weights": bool(loaded[0]["random_weights"]) if loaded else s.checkpoint is None,
+            "checkpoint": None if s.checkpoint is None or s.backend != "torch" else str(s.checkpoint),
             "devices": list(s.devices),
             "ready": self.ready,
             "draining": self._draining,
@@ -542,6 +547,6 @@ class Engine:
                 "max_timeout_s": s.max_timeout_s,
             },
         }
-        if s.checkpoint is None:
+        if info["random_weights"]:
             info["warning"] = RANDOM_WEIGHTS_WARNING
         return info

@@ -81,6 +81,17 @@ class Settings(BaseSettings):
     precision: Literal["fp32", "bf16", "fp16"] = Field(
         "fp32", description="inference precision; bf16 and fp16 (autocast) on CUDA only"
     )
+    backend: Literal["torch", "onnxruntime", "openvino"] = Field(
+        "torch",
+        description="what runs the network: torch (the checkpoint), or onnxruntime / openvino (the exported "
+        "--model-file of python -m model.export onnx; extras [onnx], [openvino]; openvino also takes "
+        "--precision bf16 on CPUs with AMX/AVX-512-BF16)",
+    )
+    model_file: Path | None = Field(
+        None,
+        description="the ONNX file the onnxruntime and openvino backends load; its metadata gives the weights "
+        "id, max disparity and activation (--checkpoint does not apply; --max-disparity, if set, must agree)",
+    )
     max_batch_size: int = Field(4, ge=1, le=256, description="most pairs of one padded shape in a batch")
     max_wait_ms: float = Field(
         10.0, ge=0, le=10_000, description="longest wait after a batch's first request for more to join"
@@ -155,7 +166,7 @@ class Settings(BaseSettings):
                 return {**data, "checkpoint": None}
         return data
 
-    @field_validator("checkpoint", "port_file", mode="before")
+    @field_validator("checkpoint", "port_file", "model_file", mode="before")
     @classmethod
     def _empty_checkpoint(cls, value: object) -> object:
         return None if value == "" else value
@@ -171,6 +182,13 @@ class Settings(BaseSettings):
     def _check_consistency(self) -> Settings:
         if self.default_timeout_s > self.max_timeout_s:
             raise ValueError(f"default_timeout_s {self.default_timeout_s} exceeds max_timeout_s {self.max_timeout_s}")
+        if self.backend != "torch":
+            # The weights, max disparity and activation come from the exported file, not a checkpoint.
+            if self.model_file is None or not self.model_file.is_file():
+                raise ValueError(f"backend {self.backend} needs --model-file, an ONNX file: got {self.model_file}")
+            if self.precision == "fp16" or (self.precision == "bf16" and self.backend != "openvino"):
+                raise ValueError(f"precision {self.precision} is not offered by the {self.backend} backend")
+            return self
         if self.precision != "fp32" and any(d == "cpu" for d in self.devices):
             raise ValueError(f"precision {self.precision} needs CUDA devices, got {','.join(self.devices)}")
         if self.checkpoint is None and not self.allow_random_weights:

@@ -70,6 +70,10 @@ class WorkerSpec:
     #: Module with the predictor: ``model.predictor``, or a test module exposing
     #: ``build_predictor(spec) -> BatchPredictor`` (used by the engine's own tests).
     predictor_module: str = DEFAULT_PREDICTOR
+    #: ``torch`` (the checkpoint through model.predictor) or ``onnxruntime`` / ``openvino``
+    #: (``model_file`` through model.backends, which never imports torch).
+    backend: str = "torch"
+    model_file: str | None = None
 
 
 def thread_environment(spec: WorkerSpec) -> dict[str, str]:
@@ -85,6 +89,16 @@ def thread_environment(spec: WorkerSpec) -> dict[str, str]:
 
 def build_predictor(spec: WorkerSpec) -> BatchPredictor:
     """The predictor of ``spec`` (imports torch through ``model.predictor``)."""
+    if spec.backend != "torch" and spec.predictor_module == DEFAULT_PREDICTOR:
+        from model.backends import build_runtime_predictor
+
+        runtime = build_runtime_predictor(spec.backend, spec.model_file, spec.num_threads, spec.precision, spec.device)
+        if spec.max_disparity is not None and spec.max_disparity != runtime.max_disparity:
+            raise ValueError(
+                f"max_disparity {spec.max_disparity} is set, but {spec.model_file} was exported "
+                f"for {runtime.max_disparity}"
+            )
+        return runtime
     module = importlib.import_module(spec.predictor_module)
     if spec.predictor_module != DEFAULT_PREDICTOR:
         predictor: BatchPredictor = module.build_predictor(spec)
@@ -169,6 +183,7 @@ def worker_main(spec: WorkerSpec, conn: Connection) -> None:
                 "pid": os.getpid(),
                 "load_s": load_s,
                 "threads": spec.num_threads,
+                "backend": spec.backend,
             },
         )
     )

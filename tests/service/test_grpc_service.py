@@ -14,9 +14,13 @@ from tests.service.helpers import ServiceProcess, load_npz, metric, pair_files, 
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServiceProcess]:
+def server(tmp_path_factory: pytest.TempPathFactory, backend_settings: dict[str, str]) -> Iterator[ServiceProcess]:
     proc = ServiceProcess(
-        tmp_path_factory.mktemp("grpc") / "service.log", max_batch_size="4", max_wait_ms="1500", queue_size="16"
+        tmp_path_factory.mktemp("grpc") / "service.log",
+        max_batch_size="4",
+        max_wait_ms="1500",
+        queue_size="16",
+        **backend_settings,  # every test here runs once per backend (tests/service/conftest.py)
     )
     try:
         proc.wait_ready()
@@ -26,10 +30,8 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServiceProcess]
 
 
 @pytest.fixture(scope="module")
-def predictor() -> Any:
-    from model.predictor import Predictor, PredictorConfig
-
-    return Predictor(PredictorConfig(max_disparity=64, allow_random_weights=True, seed=0, num_threads=1))
+def predictor(backend_predictor: Any) -> Any:
+    return backend_predictor
 
 
 def test_predict_is_bit_equal_to_the_predictor_and_to_http(server: ServiceProcess, predictor: Any) -> None:

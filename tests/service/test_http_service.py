@@ -35,9 +35,10 @@ POST = "POST /disparity"
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServiceProcess]:
+def server(tmp_path_factory: pytest.TempPathFactory, backend_settings: dict[str, str]) -> Iterator[ServiceProcess]:
     proc = ServiceProcess(
         tmp_path_factory.mktemp("http") / "service.log",
+        **backend_settings,  # every test here runs once per backend (tests/service/conftest.py)
         max_batch_size="4",
         max_wait_ms="1500",  # generous: the concurrent uploads must meet in one window on a busy machine
         queue_size="16",
@@ -52,11 +53,9 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServiceProcess]
 
 
 @pytest.fixture(scope="module")
-def predictor() -> Any:
+def predictor(backend_predictor: Any) -> Any:
     """The predictor the service runs, built in this process with the same config and threads."""
-    from model.predictor import Predictor, PredictorConfig
-
-    return Predictor(PredictorConfig(max_disparity=64, allow_random_weights=True, seed=0, num_threads=1))
+    return backend_predictor
 
 
 def post(server: ServiceProcess, left: np.ndarray, right: np.ndarray, **data: Any) -> httpx.Response:
@@ -289,10 +288,11 @@ def test_bad_inputs_get_their_status_and_the_service_keeps_serving(server: Servi
     )
 
 
-def test_health_model_metrics_and_openapi(server: ServiceProcess) -> None:
+def test_health_model_metrics_and_openapi(server: ServiceProcess, backend: str) -> None:
     assert server.client.get("/healthz").json() == {"status": "ok"}
     assert server.client.get("/readyz").json() == {"status": "ready"}
     info = server.client.get("/v1/model").json()
+    assert info["backend"] == backend and (info["model_file"] is None) == (backend == "torch")
     assert info["architecture"] == "CFNet" and info["max_disparity"] == 64 and info["activation"] == "mish"
     assert info["weights_id"] == "random-seed0" and info["random_weights"] is True and "RANDOM" in info["warning"]
     assert info["devices"] == ["cpu"] and info["workers"][0]["state"] == "ready"
@@ -337,9 +337,10 @@ def _maps(pid: int) -> str:
     return Path(f"/proc/{pid}/maps").read_text()
 
 
-def test_the_front_end_never_imports_torch(server: ServiceProcess) -> None:
+def test_the_front_end_never_imports_torch(server: ServiceProcess, backend: str) -> None:
     (worker_pid,) = server.worker_pids()
-    assert "libtorch" in _maps(worker_pid)  # the check can see torch where it is
+    # the check can see torch where it is; an exported-model worker never loads it
+    assert ("libtorch" in _maps(worker_pid)) == (backend == "torch")
     assert "libtorch" not in _maps(server.pid)
     # every front-end module, the app built over a real (unstarted) engine: still no torch
     code = (
