@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
+import os
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -11,7 +14,7 @@ import torch
 from model.cfnet import CFNet
 from model.checkpoint import save_checkpoint
 from model.config import CFNetConfig
-from model.predictor import InputError, Predictor, PredictorConfig
+from model.predictor import InputError, Prediction, Predictor, PredictorConfig
 from model.preprocess import pad_top_right, to_normalized_tensor
 
 CFG = PredictorConfig(max_disparity=64, allow_random_weights=True, seed=0)
@@ -99,7 +102,7 @@ def test_config_validation() -> None:
     with pytest.raises(ValueError, match="random"):
         PredictorConfig()
     with pytest.raises(ValueError, match="CUDA"):
-        PredictorConfig(allow_random_weights=True, precision="bf16")
+        PredictorConfig(allow_random_weights=True, precision="fp16")  # bf16 runs on CPUs too (issue 12)
     with pytest.raises(ValueError, match="multiple of 32"):
         PredictorConfig(allow_random_weights=True, max_disparity=100)
 
@@ -117,18 +120,126 @@ def test_checkpoint_gives_weights_id(tmp_path: Path) -> None:
     assert np.array_equal(p.predict(left, right).disparity, ref.disparity[0].numpy())
 
 
+# ----------------------------------------------------------------------------- CUDA (``-m gpu``)
+#
+# Skipped without a GPU. bench/gpu_check.sh runs them on a lent one (CFNET_TEST_DEVICE picks the
+# device, cuda by default). The CPU side of the runner is tested in tests/model/test_cuda_runner.py.
+
+needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+GPU_DEVICE = os.environ.get("CFNET_TEST_DEVICE", "cuda") if torch.cuda.is_available() else "cuda"
+MAPS = ("disparity", "uncertainty", "disparity_s3", "uncertainty_s3", "disparity_s4", "uncertainty_s4")
+
+
+def _gpu(precision: str = "fp32", **kw: Any) -> Predictor:
+    cfg = PredictorConfig(max_disparity=64, allow_random_weights=True, seed=0, device=GPU_DEVICE, **kw)
+    return Predictor(dataclasses.replace(cfg, precision=precision))  # type: ignore[arg-type]
+
+
+def _bits_equal(a: Prediction, b: Prediction) -> bool:
+    return all(np.array_equal(getattr(a, m), getattr(b, m)) for m in MAPS)
+
+
+def _batches() -> list[tuple[list[np.ndarray], list[np.ndarray]]]:
+    """Three batches over two padded shapes: mixed sizes (96×160), gray, a batch of one (64×128)."""
+    a, b, c = _pair(70, 130, seed=1), _pair(90, 150, shift=7, seed=2), _pair(96, 160, seed=3)
+    gray = _pair(64, 128, seed=4)
+    return [([a[0], b[0], c[0]], [a[1], b[1], c[1]]), ([gray[0][..., 0]], [gray[1][..., 0]]), ([b[0]], [b[1]])]
+
+
 @pytest.mark.gpu
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
-def test_cuda_matches_cpu_and_autocast_runs() -> None:
+@needs_cuda
+def test_cuda_matches_cpu_and_reduced_precisions_run() -> None:
     left, right = _pair(96, 192)
     cpu = Predictor(CFG).predict(left, right)
-    gpu = Predictor(PredictorConfig(max_disparity=64, allow_random_weights=True, device="cuda")).predict(left, right)
+    gpu = _gpu().predict(left, right)
     assert np.abs(cpu.disparity_s4 - gpu.disparity_s4).max() < 1e-2
     for prec in ("bf16", "fp16"):
-        out = Predictor(
-            PredictorConfig(max_disparity=64, allow_random_weights=True, device="cuda", precision=prec)  # type: ignore[arg-type]
-        ).predict(left, right)
+        p = _gpu(prec)
+        assert p.precision == prec and p.runner is not None
+        out = p.predict(left, right)
         assert out.disparity.dtype == np.float32 and np.isfinite(out.disparity).all()
+        # bf16: the fast path's mixed precision (no autocast); fp16: autocast
+        assert p.runner.autocast == (None if prec == "bf16" else torch.float16)
+
+
+@pytest.mark.gpu
+@needs_cuda
+@pytest.mark.parametrize("precision", ["fp32", "bf16", "fp16"])
+def test_cuda_runner_gives_the_plain_paths_bits(precision: str) -> None:
+    """predict_batch on CUDA (uint8 staging, table normalisation, streams) against the plain path
+    (normalise and pad on the CPU, ``.to(device)``, one forward, ``.cpu()``) on the same batches."""
+    p = _gpu(precision)
+    assert p.runner is not None and not p.runner.graphs
+    for lefts, rights in _batches():
+        staged = p.predict_batch(lefts, rights)
+        plain = p._predict_pairs(p._batch_arrays(lefts, rights))
+        assert len(staged) == len(plain) and all(_bits_equal(s, q) for s, q in zip(staged, plain, strict=True))
+    assert p.runner.keys() == [(3, 96, 160), (1, 64, 128), (1, 96, 160)]
+
+
+@pytest.mark.gpu
+@needs_cuda
+@pytest.mark.parametrize("precision", ["fp32", "bf16", "fp16"])
+def test_cuda_graphs_replay_the_eager_bits(precision: str) -> None:
+    eager, graphed = _gpu(precision), _gpu(precision, cuda_graphs=True)
+    assert graphed.runner is not None and graphed.runner.graphs
+    for _ in range(2):  # the second round replays graphs captured in the first
+        for lefts, rights in _batches():
+            want = eager.predict_batch(lefts, rights)
+            got = graphed.predict_batch(lefts, rights)
+            assert all(_bits_equal(g, w) for g, w in zip(got, want, strict=True))
+    stats = graphed.runner.stats
+    assert stats.capture_failures == {}, stats.capture_failures
+    assert stats.captures == 3 and stats.graph_replays == 6 and stats.eager_batches == 0
+    assert set(graphed.runner.graph_keys()) == {(3, 96, 160), (1, 64, 128), (1, 96, 160)}
+
+
+@pytest.mark.gpu
+@needs_cuda
+@pytest.mark.parametrize("graphs", [False, True])
+def test_overlapped_submissions_give_the_sequential_results(graphs: bool) -> None:
+    """Batch k+1 submitted before batch k's results are taken (what the worker does with two
+    batches in hand): each gets its own staging slot and its own results, in order."""
+    p = _gpu(cuda_graphs=graphs)
+    batches = _batches()
+    want = [p.predict_batch(*b) for b in batches]
+    pending = [p.submit(*b) for b in (*batches, batches[0])]
+    assert p.runner is not None and p.runner.slots((3, 96, 160)) == 2  # two in flight at once
+    got = [q.result() for q in pending]
+    for g, w in zip(got, [*want, want[0]], strict=True):
+        assert all(_bits_equal(a, b) for a, b in zip(g, w, strict=True))
+    assert all(q.forward_s is not None and q.forward_s > 0 for q in pending)
+
+
+@pytest.mark.gpu
+@needs_cuda
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_cuda_forward_has_no_host_synchronisation(precision: str) -> None:
+    p = _gpu(precision)
+    left, right = _pair(96, 160, seed=5)
+    lt = to_normalized_tensor(left).to(p.device)
+    rt = to_normalized_tensor(right).to(p.device)
+    torch.cuda.synchronize()
+    torch.cuda.set_sync_debug_mode("error")
+    try:
+        with torch.inference_mode():
+            out = p.model.infer(lt, rt)
+    finally:
+        torch.cuda.set_sync_debug_mode("default")
+    assert bool(torch.isfinite(out.disparity).all())
+
+
+@pytest.mark.gpu
+@needs_cuda
+def test_cuda_memory_stats_device_info_and_ieee_fp32() -> None:
+    p = _gpu()
+    p.predict_batch(*_batches()[0])
+    stats = p.memory_stats()
+    assert stats is not None and stats["peak_allocated_bytes"] >= stats["allocated_bytes"] > 0
+    assert stats["reserved_bytes"] >= stats["allocated_bytes"]
+    info = p.device_info()
+    assert str(info["uuid"]).startswith(("GPU-", "MIG-")) and int(info["total_memory_bytes"]) > 2**30
+    assert not torch.backends.cudnn.allow_tf32 and not torch.backends.cuda.matmul.allow_tf32
 
 
 def test_batch_of_one_padded_shape_with_different_sizes(predictor: Predictor) -> None:
