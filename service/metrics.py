@@ -5,6 +5,8 @@ from __future__ import annotations
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from prometheus_client.exposition import CONTENT_TYPE_LATEST
 
+from service.gpu_metrics import NvmlCollector
+
 #: Latency buckets, 5 ms to 30 s, with boundaries at the usual objectives.
 LATENCY_BUCKETS = (
     0.005,
@@ -35,7 +37,7 @@ METRICS_CONTENT_TYPE = CONTENT_TYPE_LATEST
 class Metrics:
     """All metrics of the service, registered in ``registry`` (a fresh one by default)."""
 
-    def __init__(self, registry: CollectorRegistry | None = None) -> None:
+    def __init__(self, registry: CollectorRegistry | None = None, nvml: object | None = None) -> None:
         self.registry = registry if registry is not None else CollectorRegistry()
         r = self.registry
         self.request_duration = Histogram(
@@ -103,6 +105,18 @@ class Metrics:
             ["transport", "method", "reason"],
             registry=r,
         )
+        # GPU: the worker's own peak (reported by the worker after its warm-up and every batch), and
+        # the device as NVML sees it (read at each scrape, service/gpu_metrics.py). No samples
+        # without a CUDA worker.
+        self.gpu_worker_peak_allocated = Gauge(
+            "cfnet_gpu_worker_peak_allocated_bytes",
+            "Peak bytes of GPU memory the worker's tensors held since it started "
+            "(torch.cuda.max_memory_allocated), by device and worker.",
+            ["device", "worker"],
+            registry=r,
+        )
+        self.gpu = NvmlCollector(nvml)
+        r.register(self.gpu)
 
     def render(self) -> bytes:
         """The text exposition format of every metric."""

@@ -228,6 +228,9 @@ class WorkerHandle:
                 str(bool(self.info["random_weights"])).lower(),
             )
             self.metrics.model_info.labels(*self._model_labels).set(1)
+            gpu = self.info.get("gpu")
+            if isinstance(gpu, dict) and gpu:  # a CUDA worker: NVML gauges of its GPU from now on
+                self.metrics.gpu.watch(self.spec.device, gpu)
             if self.info["random_weights"]:
                 logger.warning(
                     "worker %d serves RANDOM weights (%s): outputs are meaningless",
@@ -236,10 +239,13 @@ class WorkerHandle:
                 )
         elif kind == "ready":
             self.info["warmup_s"] = msg[1]["warmup_s"]
+            self._record_gpu_memory(msg[1])
             self._set_state(WorkerState.READY)
         elif kind == "fatal":
             self.fatal_error = str(msg[1])
         elif kind in ("result", "error"):
+            if kind == "result":
+                self._record_gpu_memory(msg[2])
             future = self._batches.get(msg[1])
             if future is not None and not future.done():
                 if kind == "result":
@@ -251,11 +257,23 @@ class WorkerHandle:
         else:
             logger.error("worker %d sent an unknown message %r", self.spec.index, kind)
 
+    def _record_gpu_memory(self, report: dict[str, Any]) -> None:
+        """The worker's ``gpu_memory`` report (CUDA workers only) → its peak-allocated gauge."""
+        memory = report.get("gpu_memory")
+        if isinstance(memory, dict) and "peak_allocated_bytes" in memory:
+            gauge = self.metrics.gpu_worker_peak_allocated
+            gauge.labels(device=self.spec.device, worker=str(self.spec.index)).set(memory["peak_allocated_bytes"])
+
+    def _forget_gpu_memory(self) -> None:
+        with contextlib.suppress(KeyError):
+            self.metrics.gpu_worker_peak_allocated.remove(self.spec.device, str(self.spec.index))
+
     def _on_exit(self, generation: int, exit_code: int | None) -> None:
         if generation != self._generation:
             return
         was = self.state
         self._conn = None
+        self._forget_gpu_memory()  # a restarted worker reports its own peak once it is ready
         if self._stopping:
             self._set_state(WorkerState.STOPPED)
         else:
@@ -298,6 +316,8 @@ class WorkerHandle:
         if self._model_labels is not None:
             with contextlib.suppress(KeyError):
                 self.metrics.model_info.remove(*self._model_labels)
+        self._forget_gpu_memory()
+        self.metrics.gpu.unwatch(self.spec.device)
         for slot in self._slots:
             slot.close()
 

@@ -143,6 +143,21 @@ groups:
             No instance has a ready worker (or none can be scraped). Every robot call fails with
             503/UNAVAILABLE at nginx. Check `docker compose ps` and the service logs.
 
+      - alert: CFNetGpuMemoryHigh
+        # The GPU gauges come from NVML on CUDA hosts only (service/gpu_metrics.py); CPU hosts have
+        # none, so this never fires there. Memory used counts every process on the GPU.
+        expr: max by (job, instance, device) (cfnet_gpu_memory_used_bytes / cfnet_gpu_memory_total_bytes) > 0.9
+        for: 10m
+        labels:
+          severity: warning
+        annotations:
+          summary: "GPU {{ $labels.device }} of {{ $labels.instance }} is {{ $value | humanizePercentage }} full"
+          description: >-
+            The GPU's memory has stayed above 90% for 10 minutes. The next larger batch, a new image
+            size or a new CUDA graph (CFNET_CUDA_GRAPHS) can fail with out-of-memory and restart the
+            worker. Compare cfnet_gpu_worker_peak_allocated_bytes (the worker's own tensors) with the
+            GPU's use (another process on the GPU?); lower CFNET_MAX_BATCH_SIZE or CFNET_MAX_IMAGE_PIXELS.
+
       - alert: CFNetInstanceDown
         expr: up{job="cfnet"} == 0
         for: 2m

@@ -247,3 +247,65 @@ tests:
               description: >-
                 The instance's process or container is gone or hung. nginx's passive health checks
                 route around it; the restart policy should bring it back.
+
+  # ---- GPU memory: cuda:0 stays at 75 of 80 GB (93.75%) -> CFNetGpuMemoryHigh after 10 min; cuda:1 at
+  # 50% never; on instance b a 9-minute peak at 95% (shorter than the 10 minutes the rule asks for)
+  # and then a plateau at exactly 90% never fire either
+  - interval: 1m
+    input_series:
+      - series: 'cfnet_gpu_memory_used_bytes{job="cfnet",instance="a:8080",device="cuda:0"}'
+        values: '75000000000+0x30'
+      - series: 'cfnet_gpu_memory_total_bytes{job="cfnet",instance="a:8080",device="cuda:0"}'
+        values: '80000000000+0x30'
+      - series: 'cfnet_gpu_memory_used_bytes{job="cfnet",instance="a:8080",device="cuda:1"}'
+        values: '40000000000+0x30'
+      - series: 'cfnet_gpu_memory_total_bytes{job="cfnet",instance="a:8080",device="cuda:1"}'
+        values: '80000000000+0x30'
+      - series: 'cfnet_gpu_memory_used_bytes{job="cfnet",instance="b:8080",device="cuda:0"}'
+        values: '76000000000+0x8 40000000000+0x10 72000000000+0x11'
+      - series: 'cfnet_gpu_memory_total_bytes{job="cfnet",instance="b:8080",device="cuda:0"}'
+        values: '80000000000+0x30'
+    alert_rule_test:
+      - alertname: CFNetGpuMemoryHigh
+        eval_time: 9m
+        exp_alerts: []
+      - alertname: CFNetGpuMemoryHigh
+        eval_time: 11m
+        exp_alerts:
+          - exp_labels:
+              severity: warning
+              job: cfnet
+              instance: a:8080
+              device: cuda:0
+            exp_annotations:
+              summary: "GPU cuda:0 of a:8080 is 93.75% full"
+              description: >-
+                The GPU's memory has stayed above 90% for 10 minutes. The next larger batch, a new image
+                size or a new CUDA graph (CFNET_CUDA_GRAPHS) can fail with out-of-memory and restart the
+                worker. Compare cfnet_gpu_worker_peak_allocated_bytes (the worker's own tensors) with the
+                GPU's use (another process on the GPU?); lower CFNET_MAX_BATCH_SIZE or CFNET_MAX_IMAGE_PIXELS.
+      - alertname: CFNetGpuMemoryHigh
+        eval_time: 25m
+        exp_alerts:
+          - exp_labels:
+              severity: warning
+              job: cfnet
+              instance: a:8080
+              device: cuda:0
+            exp_annotations:
+              summary: "GPU cuda:0 of a:8080 is 93.75% full"
+              description: >-
+                The GPU's memory has stayed above 90% for 10 minutes. The next larger batch, a new image
+                size or a new CUDA graph (CFNET_CUDA_GRAPHS) can fail with out-of-memory and restart the
+                worker. Compare cfnet_gpu_worker_peak_allocated_bytes (the worker's own tensors) with the
+                GPU's use (another process on the GPU?); lower CFNET_MAX_BATCH_SIZE or CFNET_MAX_IMAGE_PIXELS.
+
+  # ---- a CPU host exports no GPU series: no GPU alert
+  - interval: 1m
+    input_series:
+      - series: 'cfnet_workers_ready{job="cfnet",instance="c:8080"}'
+        values: '1+0x30'
+    alert_rule_test:
+      - alertname: CFNetGpuMemoryHigh
+        eval_time: 25m
+        exp_alerts: []
