@@ -203,6 +203,8 @@ class Engine:
             predictor_module=self._predictor_module,
             backend=s.backend,
             model_file=None if s.model_file is None else str(s.model_file),
+            force_precision=s.force_precision,
+            cuda_graphs=s.cuda_graphs,
         )
 
     async def start(self) -> None:
@@ -521,7 +523,11 @@ class Engine:
             "architecture": "CFNet",
             "max_disparity": loaded[0].get("max_disparity", s.max_disparity) if loaded else s.max_disparity,
             "activation": loaded[0].get("activation", s.activation) if loaded else s.activation,
-            "precision": s.precision,
+            # what runs, as the first loaded worker reports it (auto resolved, bf16 fallen back)
+            "precision": loaded[0].get("precision", s.precision) if loaded else s.precision,
+            "precision_requested": s.precision,
+            "precision_note": loaded[0].get("precision_note") if loaded else None,
+            "cuda_graphs": s.cuda_graphs,
             "backend": s.backend,
             "model_file": None if s.model_file is None else str(s.model_file),
             "weights_id": weights_id,

@@ -79,8 +79,18 @@ def status_code(error: ServiceError) -> grpc.StatusCode:
 
 
 def server_options(settings: Settings) -> list[tuple[str, int]]:
-    """Channel arguments of the server: message limits and keepalive for flaky links."""
+    """Channel arguments of the server: message limits, keepalive for flaky links, connection age."""
+    age: list[tuple[str, int]] = []
+    if settings.grpc_max_connection_age_s > 0:
+        # Clients with a dns:/// target and round_robin look the name up again only when a
+        # connection closes: ageing connections out is how replicas added by a scale-up get calls.
+        # The grace is unbounded so a robot's long StreamPredict is never cut; new calls move over.
+        age = [
+            ("grpc.max_connection_age_ms", int(settings.grpc_max_connection_age_s * 1000)),
+            ("grpc.max_connection_age_grace_ms", 2**31 - 1),
+        ]
     return [
+        *age,
         ("grpc.max_receive_message_length", settings.grpc_max_message_bytes),
         ("grpc.max_send_message_length", settings.grpc_max_message_bytes),
         ("grpc.keepalive_time_ms", int(settings.grpc_keepalive_time_s * 1000)),
@@ -339,8 +349,8 @@ class GrpcFrontEnd:
             },
         )
 
-    async def _abort(self, context: grpc.aio.ServicerContext, error: ServiceError) -> NoReturn:
-        trailers: list[tuple[str, str]] = [("cfnet-error", error.code)]
+    async def _abort(self, context: grpc.aio.ServicerContext, error: ServiceError, request_id: str) -> NoReturn:
+        trailers: list[tuple[str, str]] = [("cfnet-error", error.code), ("x-request-id", request_id)]
         if isinstance(error, OverloadedError):
             retry = max(1.0, math.ceil(error.retry_after_s or 1.0))
             trailers += [("retry-after-s", str(int(retry))), ("grpc-retry-pushback-ms", str(int(retry * 1000)))]
@@ -358,14 +368,18 @@ class GrpcFrontEnd:
             try:
                 if method in INFERENCE_METHODS:
                     self._admit(call)
-                await context.send_initial_metadata((("x-request-id", call.request_id),))
                 response = await body(request, context, call)
+                # Headers go out with the answer, not before the work: a proxy that has relayed no
+                # response headers can still resend the call to another replica, or answer
+                # UNAVAILABLE, when this one dies mid-call; after headers it can only reset the
+                # stream, which clients see as INTERNAL and do not retry.
+                await context.send_initial_metadata((("x-request-id", call.request_id),))
                 status = "OK"
                 return response
             except ServiceError as error:
                 status = error.grpc_code
                 self._close(call, status)  # before abort sends the status: metrics match what clients saw
-                await self._abort(context, error)
+                await self._abort(context, error, call.request_id)
             except asyncio.CancelledError:
                 status = "CANCELLED"
                 raise
@@ -392,14 +406,17 @@ class GrpcFrontEnd:
             try:
                 if method in INFERENCE_METHODS:
                     self._admit(call)
-                await context.send_initial_metadata((("x-request-id", call.request_id),))
+                headers_sent = False
                 async for response in body(requests, context, call):
+                    if not headers_sent:  # with the first answer (see _unary)
+                        await context.send_initial_metadata((("x-request-id", call.request_id),))
+                        headers_sent = True
                     yield response
                 status = "OK"
             except ServiceError as error:
                 status = error.grpc_code
                 self._close(call, status)  # before abort sends the status: metrics match what clients saw
-                await self._abort(context, error)
+                await self._abort(context, error, call.request_id)
             except (asyncio.CancelledError, GeneratorExit):
                 status = "CANCELLED"
                 raise

@@ -78,8 +78,20 @@ class Settings(BaseSettings):
     activation: Literal["mish", "relu"] | None = Field(
         None, description="activation the weights were trained with (null: the checkpoint's own, else mish)"
     )
-    precision: Literal["fp32", "bf16", "fp16"] = Field(
-        "fp32", description="inference precision; bf16 and fp16 (autocast) on CUDA only"
+    precision: Literal["fp32", "bf16", "fp16", "auto"] = Field(
+        "fp32",
+        description="inference precision: fp32 (conformance; IEEE fp32 on CUDA, no TF32), bf16 (the mixed-precision "
+        "fast path, on CUDA and on CPUs, used on a CPU only with AMX or AVX-512-BF16 unless --force-precision), fp16 "
+        "(CUDA autocast only), auto (bf16 where the device runs it natively, else fp32)",
+    )
+    force_precision: bool = Field(
+        False, description="run bf16 on a CPU without native bf16 support anyway (emulated: slower than fp32)"
+    )
+    cuda_graphs: bool = Field(
+        False,
+        description="on CUDA workers, capture a CUDA graph of the forward per padded shape and batch size on its "
+        "first batch and replay it afterwards (same bits as eager; each capture costs about three forwards and "
+        "keeps its own activation memory); no effect on CPU workers",
     )
     backend: Literal["torch", "onnxruntime", "openvino"] = Field(
         "torch",
@@ -121,7 +133,8 @@ class Settings(BaseSettings):
         600.0, gt=0, description="longest a worker may take to load and warm up before it is restarted"
     )
     batches_per_worker: int = Field(
-        1, ge=1, le=8, description="batches handed to one worker at a time (>1 overlaps IPC with compute)"
+        1, ge=1, le=8, description="batches handed to one worker at a time (>1 overlaps IPC with compute, and "
+        "on CUDA the next batch's upload with the current forward)"
     )
     shutdown_grace_s: float = Field(130.0, ge=0, description="longest SIGTERM waits for accepted requests to finish")
     grpc_max_message_bytes: int = Field(
@@ -134,6 +147,12 @@ class Settings(BaseSettings):
     )
     grpc_keepalive_timeout_s: float = Field(
         10.0, gt=0, description="a gRPC connection whose keepalive ping is not answered within this is closed"
+    )
+    grpc_max_connection_age_s: float = Field(
+        300.0,
+        ge=0,
+        description="a gRPC connection older than this is asked to go away (GOAWAY) after its calls end, so that "
+        "clients balancing over dns:/// re-resolve and find new replicas; open streams are not cut (0: never)",
     )
     grpc_stream_window: int = Field(
         8, ge=1, le=1024, description="frames of one gRPC stream in flight at a time (decoding, queued or running)"
@@ -189,8 +208,8 @@ class Settings(BaseSettings):
             if self.precision == "fp16" or (self.precision == "bf16" and self.backend != "openvino"):
                 raise ValueError(f"precision {self.precision} is not offered by the {self.backend} backend")
             return self
-        if self.precision != "fp32" and any(d == "cpu" for d in self.devices):
-            raise ValueError(f"precision {self.precision} needs CUDA devices, got {','.join(self.devices)}")
+        if self.precision == "fp16" and any(d == "cpu" for d in self.devices):
+            raise ValueError(f"precision fp16 needs CUDA devices (on a CPU use bf16), got {','.join(self.devices)}")
         if self.checkpoint is None and not self.allow_random_weights:
             raise ValueError(
                 "no checkpoint: pass --checkpoint PATH, or --allow-random-weights to serve random "

@@ -364,3 +364,47 @@ async def test_sigterm_finishes_in_flight_calls_then_ends_streams(tmp_path: Path
         proc.stop()
     with pytest.raises(httpx.TransportError):
         httpx.get(proc.url + "/healthz", timeout=1)
+
+
+def test_connections_age_out_without_cutting_streams(tmp_path: Path) -> None:
+    """grpc_max_connection_age_s: the server GOAWAYs old connections (so dns:/// clients re-resolve
+    and reach new replicas) but lets an open StreamPredict run on; new calls open a new connection."""
+    import threading
+
+    proc = fake_server(tmp_path, fake_delay_s="0.05", grpc_max_connection_age_s="1")
+    try:
+        proc.wait_ready()
+        states: list[grpc.ChannelConnectivity] = []
+        channel = grpc.insecure_channel(proc.grpc_target, options=channel_options())
+        channel.subscribe(states.append, try_to_connect=False)
+        info = channel.unary_unary(f"/{SERVICE_NAME}/GetModelInfo")
+        assert pb.GetModelInfoResponse.FromString(info(pb.GetModelInfoRequest().SerializeToString(), timeout=60))
+        second_sent = threading.Event()
+
+        def frames() -> Iterator[bytes]:
+            for i, pause in ((200, 0.0), (201, 3.0)):  # the second frame comes after the connection's age
+                time.sleep(pause)
+                left, right = pair(i)
+                msg = pb.StreamPredictRequest(
+                    frame=pb.StereoFrame(frame_id=str(i), left=image_message(left), right=image_message(right))
+                )
+                if i == 201:
+                    second_sent.set()
+                yield msg.SerializeToString()
+
+        stream = channel.stream_stream(f"/{SERVICE_NAME}/StreamPredict")
+        answers = [pb.StreamPredictResponse.FromString(a).result for a in stream(frames(), timeout=120)]
+        assert second_sent.is_set()
+        assert [a.frame_id for a in answers] == ["200", "201"]
+        assert all(a.status == pb.FRAME_STATUS_OK for a in answers), answers
+        # the aged connection went away once its stream ended: the channel left READY (round_robin
+        # reconnects at once: READY -> CONNECTING/IDLE -> READY), and calls still work
+        ready = grpc.ChannelConnectivity.READY
+        deadline = time.monotonic() + 60
+        while not any(s != ready for s in states[states.index(ready) :]):
+            assert time.monotonic() < deadline, states
+            time.sleep(0.05)
+        assert pb.GetModelInfoResponse.FromString(info(pb.GetModelInfoRequest().SerializeToString(), timeout=60))
+        channel.close()
+    finally:
+        assert proc.stop() == 0, proc.log()

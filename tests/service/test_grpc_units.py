@@ -141,6 +141,7 @@ class FakeEngine:
         self.calls = 0
         self.admissions: list[Admission] = []
         self.open_admissions = 0
+        self.gate: asyncio.Event | None = None  # when set, infer waits for it (a model still running)
 
     def add_listener(self, callback: Callable[[], None]) -> None:
         self.listeners.append(callback)
@@ -172,6 +173,8 @@ class FakeEngine:
     ) -> EngineResult:
         assert admission is not None and admission.open, "the front-end infers without an open admission"
         self.calls += 1
+        if self.gate is not None:
+            await self.gate.wait()
         if self.error is not None:
             raise self.error
         disparity = left[..., 0].astype(np.float32)
@@ -232,6 +235,28 @@ async def test_port_zero_predict_and_request_id(front: Front) -> None:
     assert dict(await call.initial_metadata())["x-request-id"] == "robot-7.42"
     samples = parse_metrics(metrics.render().decode())
     assert metric(samples, "cfnet_requests_total", transport="grpc", method="Predict", status="OK") == 1
+
+
+async def test_response_headers_leave_with_the_answer_not_before_the_work(front: Front) -> None:
+    # A proxy (nginx) relays response headers at once; a replica that dies after sending them can
+    # only have its stream reset (INTERNAL at the robot). Before them, the proxy can still retry.
+    _, engine, _, channel = front
+    engine.gate = asyncio.Event()
+    call = _raw_predict(channel)(_request(), metadata=(("x-request-id", "robot-9.1"),))
+    while engine.calls == 0:  # the model is running
+        await asyncio.sleep(0.01)
+    with pytest.raises(asyncio.TimeoutError):
+        await asyncio.wait_for(asyncio.shield(call.initial_metadata()), timeout=0.5)
+    engine.gate.set()
+    assert pb.PredictResponse.FromString(await call).result.status == pb.FRAME_STATUS_OK
+    assert dict(await call.initial_metadata())["x-request-id"] == "robot-9.1"
+    # an error carries the request id in its trailers
+    engine.gate, engine.error = None, OverloadedError("queue full", retry_after_s=2.0)
+    failed = _raw_predict(channel)(_request(), metadata=(("x-request-id", "robot-9.2"),))
+    with pytest.raises(grpc.aio.AioRpcError) as info:
+        await failed
+    assert info.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+    assert dict(info.value.trailing_metadata())["x-request-id"] == "robot-9.2"
 
 
 @pytest.mark.parametrize("garbage", [b"\xff\xff\xff\xff", b"\x0a\x05abc", b"\x08"])
