@@ -1,6 +1,8 @@
-"""Benchmark of the service against the bare predictor (CPU, random weights).
+"""Benchmark of the service against the bare predictor (random weights; CPU by default).
 
     python bench/bench_service.py [--height 256 --width 512 --max-disparity 256 ...]
+    python bench/bench_service.py --device cuda:0 --precision bf16 --cuda-graphs --batches-per-worker 2 \
+        --height 384 --width 1248 --json out.json        # on a GPU (bench/gpu_check.sh runs this)
 
 1. The predictor in this process: forward time of one pair, and batched throughput.
 2. ``python -m service`` as a subprocess: HTTP latency p50/p99 at concurrency 1, and
@@ -8,8 +10,11 @@
 3. The IPC cost per pair at 384x1248: the engine's real transport (shared memory + pipe)
    with a worker whose predictor returns at once, so only the transport is timed.
 
-It prints one table. On a small CPU the forward dominates everything; keep the request
-counts small (``--requests``) to bound the run time.
+It prints one table (and with ``--json`` writes the numbers). On a small CPU the forward dominates
+everything; keep the request counts small (``--requests``) to bound the run time. The predictor
+baseline runs ``predict_batch``, the worker's own call (on CUDA: the staged runner). On CUDA every
+batch size is run once, untimed, before the timed runs, so that warm-up and CUDA graph captures
+(``--cuda-graphs``) stay out of the numbers.
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import gc
+import json
 import os
 import platform
 import statistics
@@ -103,31 +109,52 @@ def _percentile(values: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(values), q))
 
 
+def _cuda(args: argparse.Namespace) -> bool:
+    return str(args.device).startswith("cuda")
+
+
 def predictor_baseline(args: argparse.Namespace) -> dict[str, float]:
     from model.predictor import Predictor, PredictorConfig
 
     p = Predictor(
-        PredictorConfig(max_disparity=args.max_disparity, allow_random_weights=True, seed=0, num_threads=args.threads)
+        PredictorConfig(
+            max_disparity=args.max_disparity, allow_random_weights=True, seed=0, num_threads=args.threads,
+            device=args.device, precision=args.precision, cuda_graphs=args.cuda_graphs,
+        )
     )
     left, right = random_pair(args.height, args.width, seed=0)
-    p.predict(left, right)  # warm-up
+    p.predict_batch([left], [right])  # warm-up (and, with --cuda-graphs, the capture)
     times = []
     for _ in range(args.forward_runs):
         t0 = time.perf_counter()
-        p.predict(left, right)
+        p.predict_batch([left], [right])
         times.append(time.perf_counter() - t0)
     pairs = [random_pair(args.height, args.width, seed=i) for i in range(args.batch)]
-    t0 = time.perf_counter()
-    p.predict_batch([a for a, _ in pairs], [b for _, b in pairs])
-    batched = time.perf_counter() - t0
+    lefts, rights = [a for a, _ in pairs], [b for _, b in pairs]
+    runs = 1
+    if _cuda(args):
+        p.predict_batch(lefts, rights)  # warm-up of the batch size
+        runs = max(1, args.forward_runs // 2)
+    batched = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        p.predict_batch(lefts, rights)
+        batched.append(time.perf_counter() - t0)
     del p
     gc.collect()
-    return {"forward_s": statistics.median(times), "batched_pairs_per_s": args.batch / batched}
+    if _cuda(args):
+        import torch
+
+        torch.cuda.empty_cache()  # leave the GPU's memory to the service's worker
+    return {"forward_s": statistics.median(times), "batched_pairs_per_s": args.batch / statistics.median(batched)}
 
 
 def service_runs(args: argparse.Namespace, log_dir: Path) -> dict[str, Any]:
+    extra = {"devices": args.device, "precision": args.precision, "cuda_graphs": str(args.cuda_graphs).lower()}
     server = ServiceProcess(
         log_dir / "bench_service.log",
+        **extra,
+        batches_per_worker=str(args.batches_per_worker),
         max_disparity=str(args.max_disparity),
         worker_threads=str(args.threads),
         max_batch_size=str(args.batch),
@@ -151,6 +178,9 @@ def service_runs(args: argparse.Namespace, log_dir: Path) -> dict[str, Any]:
             return time.perf_counter() - t0
 
         one(0)  # first request after warm-up
+        if _cuda(args):  # every batch size once, untimed: cuDNN set-up and graph captures
+            with ThreadPoolExecutor(16) as pool:
+                list(pool.map(one, range(16)))
         latencies = [one(i) for i in range(args.requests)]
         out["c1_p50_s"] = _percentile(latencies, 50)
         out["c1_p99_s"] = _percentile(latencies, 99)
@@ -229,7 +259,7 @@ def grpc_rows(svc: dict[str, Any], base: dict[str, float]) -> list[tuple[str, st
     for kind, label in (("unary", "gRPC unary"), ("stream", "gRPC stream")):
         for q in ("p50", "p99"):
             value = svc[f"{kind}_{q}_s"]
-            over = f"+{100 * (value / forward - 1):.1f}% over forward"
+            over = f"{100 * (value / forward - 1):+.1f}% over forward"
             rows.append((f"{label} latency {q}, concurrency 1", f"{value:.3f} s", over))
         rows.append((f"{label} throughput, concurrency 1", f"{svc[f'{kind}_c1']:.3f} pairs/s",
                      f"{100 * svc[f'{kind}_c1'] * forward:.0f}% of 1/forward"))  # fmt: skip
@@ -254,6 +284,11 @@ def main() -> None:
     parser.add_argument("--ipc-width", type=int, default=1248)
     parser.add_argument("--log-dir", type=Path, default=Path("/tmp"))
     parser.add_argument("--no-grpc", action="store_true", help="skip the gRPC unary and streaming rows")
+    parser.add_argument("--device", default="cpu", help="cpu or cuda[:N]: the predictor's and the worker's device")
+    parser.add_argument("--precision", default="fp32", choices=["fp32", "bf16", "fp16", "auto"])
+    parser.add_argument("--cuda-graphs", action="store_true", help="CUDA graphs in the predictor and the worker")
+    parser.add_argument("--batches-per-worker", type=int, default=1, help="the service's CFNET_BATCHES_PER_WORKER")
+    parser.add_argument("--json", type=Path, help="also write every number to this JSON file")
     args = parser.parse_args()
 
     t_start = time.perf_counter()
@@ -271,19 +306,21 @@ def main() -> None:
     )
     print(
         f"CFNet random weights, max_disparity {args.max_disparity}, {args.height}x{args.width}, "
-        f"{args.threads} threads, max_batch_size {args.batch}, max_wait_ms {args.max_wait_ms}\n"
+        f"{args.threads} threads, max_batch_size {args.batch}, max_wait_ms {args.max_wait_ms}, "
+        f"{args.device} {args.precision}{' CUDA graphs' if args.cuda_graphs else ''}, "
+        f"batches_per_worker {args.batches_per_worker}\n"
     )
     rows = [
         ("predictor forward, 1 pair", f"{forward:.3f} s", ""),
         (
             "HTTP latency p50, concurrency 1",
             f"{svc['c1_p50_s']:.3f} s",
-            f"+{100 * (svc['c1_p50_s'] / forward - 1):.1f}% over forward",
+            f"{100 * (svc['c1_p50_s'] / forward - 1):+.1f}% over forward",
         ),
         (
             "HTTP latency p99, concurrency 1",
             f"{svc['c1_p99_s']:.3f} s",
-            f"+{100 * (svc['c1_p99_s'] / forward - 1):.1f}% over forward",
+            f"{100 * (svc['c1_p99_s'] / forward - 1):+.1f}% over forward",
         ),
         ("predictor batched throughput", f"{base['batched_pairs_per_s']:.3f} pairs/s", f"batch {args.batch}"),
         (
@@ -320,6 +357,12 @@ def main() -> None:
     for name, value, note in rows:
         print(f"| {name.ljust(width)} | {value} | {note} |")
     print(f"\n(total benchmark time {time.perf_counter() - t_start:.0f} s)")
+    if args.json is not None:
+        settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
+        record = {"settings": settings, "predictor": base, "service": svc, "ipc_null_model_per_pair_s": ipc_pair_s,
+                  "ipc_null_model_batch_round_trip_s": ipc_batch_s, "rows": [list(r) for r in rows],
+                  "total_s": time.perf_counter() - t_start}  # fmt: skip
+        args.json.write_text(json.dumps(record, indent=1))
 
 
 if __name__ == "__main__":
