@@ -302,11 +302,19 @@ def validate(
 
 
 def _data_worker_init(worker_id: int) -> None:
-    """One thread per data worker: OpenCV's own pool would compete with the trainer's threads."""
+    """One thread per data worker, and signals left to the trainer.
+
+    OpenCV's own pool would compete with the trainer's threads. A SIGTERM or Ctrl-C sent to the
+    whole process group must reach only the trainer, which finishes its step and checkpoints, then
+    ends its workers itself: a worker that died of the signal would crash the trainer's next
+    ``next(batches)`` before it could write the checkpoint.
+    """
     import cv2
 
     cv2.setNumThreads(1)
     torch.set_num_threads(1)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 # ----------------------------------------------------------------------------- trainer

@@ -151,3 +151,25 @@ def test_cpu_bf16_autocast_and_monitor_are_logged(tmp_path: Path) -> None:
     monitors = [r for r in records if "monitor" in r]
     assert len(monitors) == 1 and monitors[0]["step"] == 2
     assert monitors[0]["monitor"]["pixels"] == 64 * 128 and monitors[0]["monitor"]["epe"] > 0
+
+
+def _worker_survives_sigterm(queue: object) -> None:
+    import os
+    import signal as sig
+
+    from model.train import _data_worker_init
+
+    _data_worker_init(0)
+    os.kill(os.getpid(), sig.SIGTERM)  # a group-wide SIGTERM reaches the data workers too
+    queue.put(torch.get_num_threads())  # type: ignore[attr-defined]
+
+
+def test_data_workers_leave_sigterm_to_the_trainer() -> None:
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    p = ctx.Process(target=_worker_survives_sigterm, args=(q,))
+    p.start()
+    p.join(120)
+    assert p.exitcode == 0 and q.get(timeout=5) == 1
