@@ -2,7 +2,7 @@
 PY ?= .venv/bin/python
 TORCH ?= torch==2.13.0
 
-.PHONY: install serve test lint typecheck bench bench-service proto deploy-check image image-gpu lock stack-test clean
+.PHONY: install serve test lint typecheck bench bench-service gpu-check proto deploy-check image image-gpu lock stack-test clean
 
 # A fresh virtual environment with the CPU build of torch (pinned for development and CI) and every
 # extra. A GPU host installs its CUDA build of torch first and runs `make install TORCH=torch`.
@@ -35,6 +35,10 @@ bench: .venv/.installed  ## forward-pass timing table of the README (CPU, 2 thre
 
 bench-service: .venv/.installed  ## service overhead and throughput table of the README
 	$(PY) bench/bench_service.py
+
+GPU_CHECK_DEVICE ?= cuda
+gpu-check:  ## the GPU check into one results file (docs/gpu.md); GPU_CHECK_DEVICE=cpu dry-runs it
+	bash bench/gpu_check.sh --device $(GPU_CHECK_DEVICE)
 
 deploy-check: .venv/.installed  ## compose, hadolint, promtool, nginx -t, Grafana JSON
 	bash deploy/ci_checks.sh
