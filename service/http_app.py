@@ -355,7 +355,7 @@ def _encode(fmt: str, result: EngineResult, left: np.ndarray, metadata: dict[str
         return codecs.encode_json(metadata, _arrays(result))
     if fmt == "png":
         return codecs.encode_png16(codecs.kitti_png_values(result.disparity, result.valid))
-    return codecs.encode_preview(left, result.disparity, result.uncertainty)
+    return codecs.encode_preview(left, result.disparity, result.uncertainty, result.weights_id)
 
 
 def _headers(meta: dict[str, Any]) -> dict[str, str]:

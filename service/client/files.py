@@ -98,6 +98,7 @@ def write_outputs(
         written.append(path)
     if "preview" in formats and left is not None:
         path = out_dir / f"{name}_preview.png"
-        path.write_bytes(codecs.encode_preview(rgb_of(left), result.disparity, result.uncertainty))
+        weights = str(result.metadata.get("weights_id") or "") or None
+        path.write_bytes(codecs.encode_preview(rgb_of(left), result.disparity, result.uncertainty, weights))
         written.append(path)
     return written

@@ -79,8 +79,10 @@ def test_cli_over_a_folder_writes_files_that_decode(server: ServiceProcess, tmp_
         assert kitti.dtype == np.uint16
         expected = np.where(right[..., 1] <= 100, np.rint(left[..., 0].astype(np.float64) * 256), 0)
         assert np.array_equal(kitti, expected.astype(np.uint16))
-        preview = Image.open(out / f"{name}_preview.png")
-        assert preview.size == (3 * 128, 64)
+        preview = np.asarray(Image.open(out / f"{name}_preview.png"))
+        # three panels over a footer of colour bars; the first panel is the left image itself
+        assert preview.shape[1] == 3 * 128 and preview.shape[0] > 64
+        assert np.array_equal(preview[:64, :128], left)
 
 
 def test_cli_one_pair_and_name_suffix_folder(server: ServiceProcess, tmp_path: Path) -> None:

@@ -119,8 +119,8 @@ def test_json_png_preview_depth_and_mask(server: ServiceProcess, predictor: Any)
     preview = post(server, left, right, format="preview")
     assert preview.status_code == 200 and preview.headers["content-type"] == "image/png"
     image = Image.open(io.BytesIO(preview.content))
-    assert image.size == (3 * 128, 64) and image.mode == "RGB"
-    np.testing.assert_array_equal(np.asarray(image)[:, :128], left)
+    assert image.size[0] == 3 * 128 and image.size[1] > 64 and image.mode == "RGB"  # maps over colour bars
+    np.testing.assert_array_equal(np.asarray(image)[:64, :128], left)
 
 
 def _post_many(server: ServiceProcess, pairs: list[tuple[np.ndarray, np.ndarray]]) -> list[httpx.Response]:
