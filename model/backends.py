@@ -229,6 +229,7 @@ class ExportedPredictor:
         self.max_disparity = self.info.max_disparity
         self.activation = self.info.activation
         self.device = config.device
+        self.precision: RuntimePrecision = config.precision  # what runs (the worker reports it)
         self._names = self.info.outputs
         if config.backend == "onnxruntime":
             self._run = self._onnxruntime(path)
@@ -299,6 +300,10 @@ class ExportedPredictor:
         return run
 
     # -- the Predictor interface
+
+    def run_padded(self, left: np.ndarray, right: np.ndarray) -> dict[str, np.ndarray]:
+        """Normalised, padded float32 B×3×H×W (≤ max_batch) → the model file's outputs by name, B×H×W."""
+        return dict(self._run(np.ascontiguousarray(left, np.float32), np.ascontiguousarray(right, np.float32)))
 
     def padded_shape(self, h: int, w: int) -> tuple[int, int]:
         """The network's input size for an h×w image."""
@@ -371,6 +376,9 @@ def build_runtime_predictor(
         raise ModelFileError(f"the {backend} backend needs a model file (--model-file, CFNET_MODEL_FILE)")
     if backend not in ("onnxruntime", "openvino"):
         raise ValueError(f"backend must be onnxruntime or openvino, got {backend!r}")
+    if precision == "auto":
+        # fp32: OpenVINO's bf16 is offered on request only (docs/export.md has its accuracy).
+        precision = "fp32"
     if precision not in ("fp32", "bf16"):
         raise ValueError(f"precision {precision!r}: the {backend} backend takes fp32 or bf16")
     return ExportedPredictor(

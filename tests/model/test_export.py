@@ -247,6 +247,27 @@ def test_openvino_runs_the_export_like_onnxruntime(onnx_exports: OnnxExports) ->
     assert np.isfinite(bf16.disparity).all() and bf16.disparity.shape == (96, 160)
 
 
+def test_openvino_fp32_on_the_authors_fixture(shared_dir: Path, fixture_net: CFNet, onnx_exports: OnnxExports) -> None:
+    """OpenVINO fp32 on the fixture, as measured (docs/export.md): the final and 1/4 outputs within the
+    tolerant tier, the continuous 1/8 stage within 1e-2 px (the tier asks 5e-3; OpenVINO gave 5.2e-3
+    on p128x320). bf16 is far off (most pixels > 0.5 px): it is offered on request, never by default."""
+    pytest.importorskip("openvino")
+    from model.backends import ExportedPredictor, RuntimeConfig
+
+    tools = _fixture_tools(shared_dir)
+    ov = ExportedPredictor(RuntimeConfig("openvino", str(onnx_exports.path("fixture")), num_threads=2))
+
+    def infer(_: CFNet, left: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        outs = ov.run_padded(left.numpy(), right.numpy())
+        return tuple(torch.from_numpy(outs[n]) for n in ("disparity", "disparity_s3", "disparity_s4"))
+
+    report = tools.check_against_fixture(fixture_net, infer, str(shared_dir / "public_fixture.npz"), fill=False)
+    for case, stats in report["cases"].items():
+        log.info("OpenVINO fp32 vs the authors' outputs, %s: %s", case, stats)
+    assert all(f.split(":")[0].endswith("out2_disp_s4") for f in report["failures"]), report["failures"]
+    assert max(st["out2_disp_s4"]["max_abs"] for st in report["cases"].values()) <= 1e-2
+
+
 # ----------------------------------------------------------------------------- the backends' numpy side
 
 
