@@ -5,7 +5,11 @@ tests/model/test_predictor.py under the ``gpu`` marker."""
 
 from __future__ import annotations
 
+import contextlib
 import logging
+from collections.abc import Callable
+from types import SimpleNamespace
+from typing import Any
 
 import numpy as np
 import pytest
@@ -160,3 +164,144 @@ def test_the_forward_has_no_host_synchronisation(
     assert "_convolution_pointwise" not in log.ops  # (what the CPU fast path calls otherwise)
     assert _HOST_SYNC_OPS.isdisjoint(log.ops), sorted(_HOST_SYNC_OPS & set(log.ops))
     assert log.bool_indexing == 0 and log.device_moves == 0
+
+
+# ----------------------------------------------------------------------------- the CUDA branches, with stand-ins
+#
+# No GPU here: these drive the runner's CUDA code (streams, events, capture, replay, fallback,
+# eviction) with stand-ins for torch.cuda's streams, events and graphs, on CPU tensors. A stream
+# that is told to wait for an event nobody recorded fails the test, so the order of the three
+# streams' work is checked; the numbers are the plain path's. The real thing: the ``gpu`` tests.
+
+
+class _Event:
+    def __init__(self, enable_timing: bool = False) -> None:
+        self.recorded = False
+
+    def record(self, stream: object = None) -> None:
+        self.recorded = True
+
+    def query(self) -> bool:
+        return self.recorded
+
+    def synchronize(self) -> None:
+        assert self.recorded, "synchronize on an event that was never recorded"
+
+    def elapsed_time(self, other: _Event) -> float:
+        assert self.recorded and other.recorded
+        return 2.0  # ms
+
+
+class _Stream:
+    def __init__(self, device: object = None) -> None:
+        self.waited: list[_Event] = []
+
+    def wait_event(self, event: _Event) -> None:
+        assert event.recorded, "a stream waits for an event that was never recorded"
+        self.waited.append(event)
+
+    def synchronize(self) -> None:
+        pass
+
+
+class _Graph:
+    def __init__(self) -> None:
+        self.replay_fn: Any = None
+
+    def replay(self) -> None:
+        self.replay_fn()
+
+
+@pytest.fixture
+def fake_cuda(monkeypatch: pytest.MonkeyPatch, predictor: Predictor) -> Callable[..., BatchRunner]:
+    """A factory of runners that take their CUDA branches on CPU tensors."""
+    from model import cuda_runner
+
+    monkeypatch.setattr(torch.cuda, "Event", _Event)
+    monkeypatch.setattr(torch.cuda, "Stream", _Stream)
+    monkeypatch.setattr(torch.cuda, "CUDAGraph", _Graph)
+    monkeypatch.setattr(torch.cuda, "graph", lambda graph, stream=None, **kw: contextlib.nullcontext())
+    monkeypatch.setattr(torch.cuda, "stream", lambda stream: contextlib.nullcontext())
+    monkeypatch.setattr(torch.cuda, "synchronize", lambda *a, **k: None)
+
+    class Slot(cuda_runner._Slot):
+        def __init__(self, key: tuple[int, int, int], device: torch.device) -> None:
+            super().__init__(key, torch.device("cpu"))
+            self.dev_u8, self.dev_out = torch.empty_like(self.host_u8), torch.empty_like(self.host_out)
+            self.compute_start, self.computed, self.uploaded, self.downloaded = (_Event() for _ in range(4))
+
+    monkeypatch.setattr(cuda_runner, "_Slot", Slot)
+    capture = cuda_runner.BatchRunner._capture
+
+    def recording_capture(self: BatchRunner, slot: Any) -> Any:
+        graph = capture(self, slot)  # warm-up passes and the "captured" forward run for real
+        graph.graph.replay_fn = lambda: graph.static_out.copy_(self._forward(graph.static_in))
+        return graph
+
+    monkeypatch.setattr(cuda_runner.BatchRunner, "_capture", recording_capture)
+
+    def make(graphs: bool, max_graphs: int = 16) -> BatchRunner:
+        runner = BatchRunner(predictor.model, "cpu", graphs=False, max_graphs=max_graphs)
+        runner.device = SimpleNamespace(type="cuda")  # type: ignore[assignment]
+        runner.graphs = graphs
+        runner.upload_stream, runner.compute_stream, runner.download_stream = _Stream(), _Stream(), _Stream()
+        runner._device = contextlib.nullcontext  # type: ignore[method-assign]
+        return runner
+
+    return make
+
+
+def _batch(h: int, w: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    return [(_img((1, h, w, 3), seed), _img((1, h, w, 3), seed + 1))]
+
+
+@pytest.mark.parametrize("graphs", [False, True])
+def test_cuda_branches_give_the_plain_bits_in_stream_order(
+    graphs: bool, fake_cuda: Callable[..., BatchRunner], predictor: Predictor
+) -> None:
+    runner = fake_cuda(graphs)
+    batch = _batch(70, 130, 20)
+    want = predictor.predict_batch([batch[0][0][0]], [batch[0][1][0]])[0]
+    first = runner.submit(batch, Prediction)
+    second = runner.submit(batch, Prediction)  # in flight together: a second slot
+    assert runner.slots((1, 96, 160)) == 2 and first.ready() and second.ready()
+    assert _same(first.result()[0], want) and _same(second.result()[0], want)
+    assert first.forward_s == pytest.approx(0.002)  # from the compute stream's events
+    # compute waited for each upload; download for each compute
+    assert len(runner.compute_stream.waited) >= 2 and len(runner.download_stream.waited) == 2  # type: ignore[attr-defined]
+    if graphs:
+        assert runner.stats.captures == 1 and runner.stats.graph_replays == 2 and runner.stats.eager_batches == 0
+        assert runner.graph_keys() == [(1, 96, 160)]
+    else:
+        assert runner.stats.eager_batches == 2 and runner.graph_keys() == []
+
+
+def test_a_failed_capture_runs_the_key_eagerly_and_says_why(
+    fake_cuda: Callable[..., BatchRunner], predictor: Predictor, monkeypatch: pytest.MonkeyPatch,
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    from model import cuda_runner
+
+    def broken(self: BatchRunner, slot: Any) -> Any:
+        raise RuntimeError("operation not permitted when stream is capturing\nmore detail")
+
+    runner = fake_cuda(True)
+    monkeypatch.setattr(cuda_runner.BatchRunner, "_capture", broken)
+    batch = _batch(64, 64, 22)
+    with caplog.at_level(logging.WARNING):
+        got = [runner.submit(batch, Prediction).result()[0] for _ in range(2)]
+    want = predictor.predict_batch([batch[0][0][0]], [batch[0][1][0]])[0]
+    assert all(_same(g, want) for g in got)
+    reason = "RuntimeError: operation not permitted when stream is capturing"  # the first line only
+    assert runner.stats.capture_failures == {(1, 64, 64): reason}
+    assert runner.stats.eager_batches == 2 and runner.graph_keys() == []  # no second try
+    assert caplog.text.count("CUDA graph capture failed for batch 1 at 64×64") == 1
+
+
+def test_graphs_beyond_the_limit_drop_the_least_recently_used(fake_cuda: Callable[..., BatchRunner]) -> None:
+    runner = fake_cuda(True, max_graphs=2)
+    for h, w, seed in ((64, 64, 30), (64, 96, 31), (64, 64, 32), (96, 64, 33)):
+        runner.submit(_batch(h, w, seed), Prediction).result()
+    # 64×64 was used again after 64×96, so 64×96 went when 96×64 came
+    assert runner.graph_keys() == [(1, 64, 64), (1, 96, 64)] and runner.stats.captures == 3
+    assert runner.stats.graph_replays == 4

@@ -219,6 +219,8 @@ def test_cuda_forward_has_no_host_synchronisation(precision: str) -> None:
     left, right = _pair(96, 160, seed=5)
     lt = to_normalized_tensor(left).to(p.device)
     rt = to_normalized_tensor(right).to(p.device)
+    with torch.inference_mode():
+        p.model.infer(lt, rt)  # first call: cuDNN/cuBLAS handles and workspaces
     torch.cuda.synchronize()
     torch.cuda.set_sync_debug_mode("error")
     try:
