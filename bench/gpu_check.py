@@ -41,6 +41,7 @@ import contextlib
 import json
 import os
 import platform
+import signal
 import subprocess
 import sys
 import tempfile
@@ -173,6 +174,28 @@ class Part:
         self.data["rows"].append(row)
         self.save()
         print(json.dumps(row, default=str), flush=True)
+
+
+def run_group(cmd: list[str], timeout: float | None = None, **kw: Any) -> tuple[int | None, str, str]:
+    """Run ``cmd`` in a process group of its own and wait; past ``timeout`` kill the whole group.
+
+    A section's children (pytest, the service and its worker, inductor's compile workers) die with
+    it, so nothing of a cut-off section holds the GPU while the next one runs. Returns (exit code,
+    or None when it was killed; stdout; stderr), the outputs "" unless piped in ``kw``.
+    """
+    proc = subprocess.Popen(cmd, start_new_session=True, **kw)
+    code: int | None
+    try:
+        out, err = proc.communicate(timeout=timeout)
+        code = proc.returncode
+    except subprocess.TimeoutExpired:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        out, err = proc.communicate()
+        code = None
+    with contextlib.suppress(ProcessLookupError, PermissionError):
+        os.killpg(proc.pid, signal.SIGKILL)  # stragglers of a finished one
+    return code, out or "", err or ""
 
 
 def _error(exc: BaseException) -> str:
@@ -551,16 +574,13 @@ def section_compile(cfg: dict[str, Any], part: Part) -> None:
             one = Path(tmp) / "one.json"
             cmd = [sys.executable, __file__, "compile-one", "--mode", mode, "--cfg", json.dumps(cfg),
                    "--part", str(one)]  # fmt: skip
-            try:
-                done = subprocess.run(cmd, cwd=REPO, text=True, capture_output=True, timeout=share)
-                print(done.stdout[-8000:], done.stderr[-8000:], sep="\n", flush=True)
-                row = json.loads(one.read_text()) if one.is_file() else {}
-                if done.returncode != 0 and row.get("status") != "ok":
-                    row.setdefault("status", "failed")
-                    row.setdefault("reason", (done.stderr.strip().splitlines() or ["?"])[-1][:400])
-            except subprocess.TimeoutExpired:
-                row = json.loads(one.read_text()) if one.is_file() else {}
+            code, out, err = run_group(cmd, share, cwd=REPO, text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+            print(out[-8000:], err[-8000:], sep="\n", flush=True)
+            row = json.loads(one.read_text()) if one.is_file() else {}
+            if code is None:
                 row.update(status="timeout", reason=f"did not finish within {share:.0f} s (compile included)")
+            elif code != 0 and row.get("status") != "ok":
+                row.update(status="failed", reason=(err.strip().splitlines() or ["?"])[-1][:400])
             part.row({"mode": mode, **row})
 
 
@@ -588,9 +608,13 @@ def compile_one(cfg: dict[str, Any], mode: str, path: Path) -> None:
         with ctx:
             return torch.stack([t.float() for t in _fields(model.infer(a, b))])
 
+    step = getattr(torch.compiler, "cudagraph_mark_step_begin", None) if mode == "reduce-overhead" else None
+
     def timed(fn: Callable[..., torch.Tensor], runs: int) -> dict[str, float]:
         times = []
         for _ in range(runs):
+            if step is not None and fn is not forward:
+                step()  # each call a new step: the previous call's outputs may be overwritten
             if cuda:
                 start, stop = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
                 start.record()
@@ -610,11 +634,13 @@ def compile_one(cfg: dict[str, Any], mode: str, path: Path) -> None:
         save(eager=timed(forward, cfg["compile_runs"]), status="compiling")
         compiled = torch.compile(forward, mode=None if mode == "default" else mode, dynamic=False)
         t0 = time.perf_counter()
-        out = compiled(lt, rt)
+        out = compiled(lt, rt).clone()  # a copy: reduce-overhead's graphs reuse their output memory
         if cuda:
             torch.cuda.synchronize()
         save(compile_s=time.perf_counter() - t0)
         for _ in range(2):
+            if step is not None:
+                step()
             compiled(lt, rt)
         stats = timed(compiled, cfg["compile_runs"])
         d = (out[0] - ref[0]).abs()
@@ -696,14 +722,14 @@ def run(args: argparse.Namespace) -> int:
             part_path = Path(tmp) / f"{name}.json"
             cmd = [sys.executable, __file__, "section", name, "--cfg", json.dumps(cfg), "--part", str(part_path)]
             t0 = time.perf_counter()
-            try:
-                env = {**os.environ, "GPU_CHECK_SECTION_LIMIT_S": str(limit), "PYTHONUNBUFFERED": "1"}
-                rc = subprocess.run(cmd, cwd=REPO, timeout=limit, env=env).returncode
+            env = {**os.environ, "GPU_CHECK_SECTION_LIMIT_S": str(limit), "PYTHONUNBUFFERED": "1"}
+            rc, _, _ = run_group(cmd, limit, cwd=REPO, env=env)
+            if rc is None:
+                entry.update(status="timeout", reason=f"cut off after {limit:.0f} s; what it saved is kept")
+            else:
                 entry["status"] = "ok" if rc == 0 else "failed"
                 if rc != 0:
                     entry["reason"] = f"exit code {rc} (see gpu_check.log)"
-            except subprocess.TimeoutExpired:
-                entry.update(status="timeout", reason=f"cut off after {limit:.0f} s; what it saved is kept")
             entry["seconds"] = round(time.perf_counter() - t0, 1)
             if part_path.is_file():
                 with contextlib.suppress(ValueError):
