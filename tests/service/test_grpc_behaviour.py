@@ -286,8 +286,10 @@ async def test_model_info_matches_http(server: ServiceProcess) -> None:
         info = await client.model_info()
     http = server.client.get("/v1/model").json()
     assert set(http) - {"checkpoint", "warning"} <= set(info), set(http) - set(info)
-    for key in ("architecture", "weights_id", "random_weights", "devices", "ready", "draining"):
+    keys = ("architecture", "weights_id", "random_weights", "devices", "ready", "draining", "precision", "backend")
+    for key in (*keys, "precision_requested", "cuda_graphs"):
         assert info[key] == http[key], key
+    assert info["precision_note"] == (http["precision_note"] or "")
     assert info["max_disparity"] == http["max_disparity"] == 64
     assert info["batching"]["max_batch_size"] == http["batching"]["max_batch_size"] == 4
     assert info["workers"][0]["pid"] == http["workers"][0]["pid"]
