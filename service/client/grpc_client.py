@@ -35,10 +35,13 @@ _CODE_NAMES: dict[int, str] = {status.value[0]: status.name for status in grpc.S
 
 def service_config(max_attempts: int = DEFAULT_MAX_ATTEMPTS, load_balancing: str = "round_robin") -> dict[str, Any]:
     """The channel's service config: the load-balancing policy and (``max_attempts`` > 1) a retry
-    policy for UNAVAILABLE on the unary methods, with exponential back-off and jitter (gRPC waits
-    a random time up to 0.5 s, 1 s, 2 s, ... before attempt 2, 3, 4, ...). Predict is a pure
-    function of its request, so a retry on another replica is safe; a stream is never retried
-    once it started."""
+    policy for UNAVAILABLE and CANCELLED on the unary methods, with exponential back-off and
+    jitter (gRPC waits a random time up to 0.5 s, 1 s, 2 s, ... before attempt 2, 3, 4, ...).
+    Predict is a pure function of its request, so a retry on another replica is safe; a stream is
+    never retried once it started. CANCELLED is what a replica's gRPC server gives a call that
+    reached it in the instant its stop began (after the drain, grpc cancels what it has not
+    matched yet); the client itself never cancels a unary call (its deadline is
+    DEADLINE_EXCEEDED, which is not retried), so a CANCELLED status came from the server."""
     if load_balancing not in LOAD_BALANCING_POLICIES:
         raise ValueError(f"load_balancing must be one of {', '.join(LOAD_BALANCING_POLICIES)}, got {load_balancing!r}")
     if max_attempts < 1:
@@ -53,7 +56,7 @@ def service_config(max_attempts: int = DEFAULT_MAX_ATTEMPTS, load_balancing: str
                     "initialBackoff": "0.5s",
                     "maxBackoff": "10s",
                     "backoffMultiplier": 2,
-                    "retryableStatusCodes": ["UNAVAILABLE"],
+                    "retryableStatusCodes": ["UNAVAILABLE", "CANCELLED"],
                 },
             }
         ]
@@ -69,7 +72,7 @@ def channel_options(
 ) -> list[tuple[str, Any]]:
     """Channel arguments: message limits, keepalive pings that detect a dead Wi-Fi link within
     ``keepalive_time_s + keepalive_timeout_s``, and the :func:`service_config` (balancing,
-    retries of UNAVAILABLE for the unary methods)."""
+    retries of UNAVAILABLE and server-side CANCELLED for the unary methods)."""
     return [
         ("grpc.max_receive_message_length", max_message_bytes),
         ("grpc.max_send_message_length", max_message_bytes),
@@ -225,8 +228,8 @@ def _bind(c: Any) -> tuple[Any, Any, Any, Any]:
     )  # fmt: skip
 
 
-class AsyncStereoClient:
-    """asyncio client over one long-lived channel; use ``async with`` or :meth:`close`.
+class _ChannelClient:
+    """The channel of a client: target, TLS or plaintext, balancing, retries, the bound RPCs.
 
     ``target``: ``host:port``, ``dns:///name:port`` or ``ipv4:a:p,b:p`` (see the module). TLS
     unless ``plaintext=True``; ``ca_file``, ``cert_file`` + ``key_file`` (mutual TLS) and
@@ -237,6 +240,9 @@ class AsyncStereoClient:
     every address of the target) or ``pick_first``. ``options``: :func:`channel_options`
     (``max_message_bytes``, ``keepalive_time_s``, ``keepalive_timeout_s``).
     """
+
+    #: ``grpc`` (blocking) or ``grpc.aio``: where the channel constructors come from
+    _grpc: Any = grpc
 
     def __init__(
         self,
@@ -257,13 +263,22 @@ class AsyncStereoClient:
             server_name=server_name, max_attempts=max_attempts, load_balancing=load_balancing, options=options,
         )  # fmt: skip
         if self.tls is None:
-            self.channel = grpc.aio.insecure_channel(target, options=args)
+            self.channel = self._grpc.insecure_channel(target, options=args)
         else:
-            self.channel = grpc.aio.secure_channel(target, self.tls.grpc_credentials(), options=args)
+            self.channel = self._grpc.secure_channel(target, self.tls.grpc_credentials(), options=args)
         self._predict, self._sequence, self._stream, self._model = _bind(self.channel)
 
     def _error(self, exc: grpc.RpcError) -> StereoClientError:
         return client_error(exc, self.tls, self.target)
+
+
+class AsyncStereoClient(_ChannelClient):
+    """asyncio client over one long-lived channel; use ``async with`` or :meth:`close`.
+
+    Arguments: see :class:`_ChannelClient` (the same as :class:`StereoClient`).
+    """
+
+    _grpc = grpc.aio
 
     async def __aenter__(self) -> AsyncStereoClient:
         return self
@@ -298,7 +313,7 @@ class AsyncStereoClient:
         try:
             response = await self._sequence(requests(), timeout=timeout)
         except grpc.RpcError as exc:
-            raise self._error(exc) from exc
+            raise await self._stream_error(exc, answered=False) from exc
         return [result_from_message(r) for r in response.results]
 
     async def stream_predict(
@@ -312,13 +327,40 @@ class AsyncStereoClient:
                 yield pb.StreamPredictRequest(frame=frame_message(frame), skip_policy=policy)
 
         call = self._stream(requests(), timeout=timeout)
+        answered = False
         try:
             async for response in call:
+                answered = True
                 yield result_from_message(response.result)
         except grpc.RpcError as exc:
-            raise self._error(exc) from exc
+            raise await self._stream_error(exc, answered) from exc
         finally:
             call.cancel()
+
+    async def _stream_error(self, exc: grpc.RpcError, answered: bool) -> StereoClientError:
+        """The error of a failed streaming call, with the status grpc.aio can lose.
+
+        When the server (or the edge: a missing client certificate, a draining replica) ends a
+        stream before its first answer while a request is being written, grpc.aio reports
+        ``INTERNAL: Internal error from Core`` instead of the server's status (grpc/grpc#36066:
+        the failed write overwrites it; the blocking API keeps it). Then a unary GetModelInfo on the
+        same channel tells why: its own error (UNAUTHENTICATED with the certificate's cause,
+        UNAVAILABLE, ...) is raised; if it succeeds the server is up and refused the stream itself,
+        reported as a retryable UNAVAILABLE ``stream_refused``.
+        """
+        error = self._error(exc)
+        lost = error.code == "INTERNAL" and not error.reason and "Internal error from Core" in error.message
+        if answered or not lost:
+            return error
+        try:
+            await self._model(pb.GetModelInfoRequest(), timeout=10.0)
+        except grpc.RpcError as probe:
+            return self._error(probe)
+        return StereoClientError(
+            code="UNAVAILABLE",
+            reason="stream_refused",
+            message=f"{self.target} ended the stream before its first answer (its status was lost: grpc/grpc#36066)",
+        )
 
     async def model_info(self, *, timeout: float | None = 10.0) -> dict[str, Any]:
         """The GetModelInfo document as a dict (the fields of GET /v1/model)."""
@@ -329,45 +371,11 @@ class AsyncStereoClient:
         return _metadata(response)
 
 
-class StereoClient:
+class StereoClient(_ChannelClient):
     """Blocking client over one long-lived channel; use ``with`` or :meth:`close`.
 
-    ``target``: ``host:port``, ``dns:///name:port`` or ``ipv4:a:p,b:p`` (see the module). TLS
-    unless ``plaintext=True``; ``ca_file``, ``cert_file`` + ``key_file`` (mutual TLS) and
-    ``server_name`` default to ``CFNET_CLIENT_CA``, ``CFNET_CLIENT_CERT``, ``CFNET_CLIENT_KEY``
-    and ``CFNET_CLIENT_SERVER_NAME`` (:mod:`service.client.tls`; a bad setting raises
-    :class:`~service.client.types.TlsConfigError` here). ``max_attempts``: attempts of a unary
-    call on UNAVAILABLE (1: no retries). ``load_balancing``: ``round_robin`` (per call over
-    every address of the target) or ``pick_first``. ``options``: :func:`channel_options`
-    (``max_message_bytes``, ``keepalive_time_s``, ``keepalive_timeout_s``).
+    Arguments: see :class:`_ChannelClient` (the same as :class:`AsyncStereoClient`).
     """
-
-    def __init__(
-        self,
-        target: str,
-        *,
-        plaintext: bool = False,
-        ca_file: str | os.PathLike[str] | None = None,
-        cert_file: str | os.PathLike[str] | None = None,
-        key_file: str | os.PathLike[str] | None = None,
-        server_name: str | None = None,
-        max_attempts: int = DEFAULT_MAX_ATTEMPTS,
-        load_balancing: str = "round_robin",
-        **options: Any,
-    ) -> None:
-        self.target = target
-        self.tls, args = _channel_setup(
-            target, plaintext=plaintext, ca_file=ca_file, cert_file=cert_file, key_file=key_file,
-            server_name=server_name, max_attempts=max_attempts, load_balancing=load_balancing, options=options,
-        )  # fmt: skip
-        if self.tls is None:
-            self.channel = grpc.insecure_channel(target, options=args)
-        else:
-            self.channel = grpc.secure_channel(target, self.tls.grpc_credentials(), options=args)
-        self._predict, self._sequence, self._stream, self._model = _bind(self.channel)
-
-    def _error(self, exc: grpc.RpcError) -> StereoClientError:
-        return client_error(exc, self.tls, self.target)
 
     def __enter__(self) -> StereoClient:
         return self

@@ -100,16 +100,27 @@ def _result(frame: Frame, response: httpx.Response, tls: TlsConfig | None) -> St
 
 
 class _Base:
-    """What both HTTP clients share: the URL, TLS, and how a transport failure is reported."""
+    """What both HTTP clients share: the URL, TLS, the httpx client, how a transport failure is reported.
+
+    ``url`` like ``https://edge.example:8443`` or ``http://127.0.0.1:8080``. ``ca_file``,
+    ``cert_file`` + ``key_file`` (mutual TLS) and ``server_name`` are the TLS settings of an
+    https:// URL, defaulting to ``CFNET_CLIENT_*`` (:mod:`service.client.tls`). Failures raise
+    :class:`StereoClientError` (a :class:`~service.client.types.StereoTlsError` for TLS);
+    ``timeout_s`` bounds each request.
+    """
+
+    #: ``httpx.Client`` or ``httpx.AsyncClient``
+    _httpx: Any = httpx.Client
 
     def __init__(
         self,
         url: str,
         *,
-        ca_file: str | os.PathLike[str] | None,
-        cert_file: str | os.PathLike[str] | None,
-        key_file: str | os.PathLike[str] | None,
-        server_name: str | None,
+        ca_file: str | os.PathLike[str] | None = None,
+        cert_file: str | os.PathLike[str] | None = None,
+        key_file: str | os.PathLike[str] | None = None,
+        server_name: str | None = None,
+        timeout_s: float = 120.0,
     ) -> None:
         parts = urlsplit(url)
         if parts.scheme not in ("http", "https") or not parts.hostname:
@@ -126,6 +137,7 @@ class _Base:
         self.verify: Any = self.tls.ssl_context() if self.tls is not None else True
         #: httpcore's SNI and certificate name override, per request.
         self.extensions = {"sni_hostname": self.tls.server_name} if self.tls and self.tls.server_name else None
+        self.client = self._httpx(base_url=url, timeout=timeout_s, verify=self.verify)
 
     def _transport_error(self, exc: httpx.TransportError) -> StereoClientError:
         tls_error = ssl_exception_error(exc, self.tls, self.host) if self.tls is not None else None
@@ -141,26 +153,9 @@ class _Base:
 
 
 class HttpStereoClient(_Base):
-    """Blocking HTTP client (httpx); ``url`` like ``https://edge.example:8443`` or ``http://127.0.0.1:8080``.
+    """Blocking HTTP client (httpx); arguments: see :class:`_Base`."""
 
-    ``ca_file``, ``cert_file`` + ``key_file`` (mutual TLS) and ``server_name`` are the TLS
-    settings of an https:// URL, defaulting to ``CFNET_CLIENT_*`` (:mod:`service.client.tls`).
-    Failures raise :class:`StereoClientError` (a :class:`~service.client.types.StereoTlsError`
-    for TLS); ``timeout_s`` bounds each request.
-    """
-
-    def __init__(
-        self,
-        url: str,
-        *,
-        ca_file: str | os.PathLike[str] | None = None,
-        cert_file: str | os.PathLike[str] | None = None,
-        key_file: str | os.PathLike[str] | None = None,
-        server_name: str | None = None,
-        timeout_s: float = 120.0,
-    ) -> None:
-        super().__init__(url, ca_file=ca_file, cert_file=cert_file, key_file=key_file, server_name=server_name)
-        self.client = httpx.Client(base_url=url, timeout=timeout_s, verify=self.verify)
+    client: httpx.Client
 
     def __enter__(self) -> HttpStereoClient:
         return self
@@ -188,20 +183,10 @@ class HttpStereoClient(_Base):
 
 
 class AsyncHttpStereoClient(_Base):
-    """asyncio HTTP client (httpx); the arguments of :class:`HttpStereoClient`."""
+    """asyncio HTTP client (httpx); arguments: see :class:`_Base` (as :class:`HttpStereoClient`)."""
 
-    def __init__(
-        self,
-        url: str,
-        *,
-        ca_file: str | os.PathLike[str] | None = None,
-        cert_file: str | os.PathLike[str] | None = None,
-        key_file: str | os.PathLike[str] | None = None,
-        server_name: str | None = None,
-        timeout_s: float = 120.0,
-    ) -> None:
-        super().__init__(url, ca_file=ca_file, cert_file=cert_file, key_file=key_file, server_name=server_name)
-        self.client = httpx.AsyncClient(base_url=url, timeout=timeout_s, verify=self.verify)
+    _httpx = httpx.AsyncClient
+    client: httpx.AsyncClient
 
     async def __aenter__(self) -> AsyncHttpStereoClient:
         return self

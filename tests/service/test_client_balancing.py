@@ -146,8 +146,9 @@ class FlakyServer:
     """An in-process gRPC server whose Predict answers UNAVAILABLE ``failures`` times per frame
     id before answering OK: the client's retry policy is seen from the server side."""
 
-    def __init__(self, failures: int) -> None:
+    def __init__(self, failures: int, code: grpc.StatusCode = grpc.StatusCode.UNAVAILABLE) -> None:
         self.failures = failures
+        self.code = code
         self.attempts: dict[str, int] = {}
         self.sizes: list[int] = []
         self.server = grpc.server(ThreadPoolExecutor(max_workers=2), options=channel_options())
@@ -165,7 +166,7 @@ class FlakyServer:
         self.attempts[frame_id] = self.attempts.get(frame_id, 0) + 1
         self.sizes.append(request.ByteSize())
         if self.attempts[frame_id] <= self.failures:
-            context.abort(grpc.StatusCode.UNAVAILABLE, "not now")
+            context.abort(self.code, "not now")
         zeros = np.zeros((64, 64), np.float32)
         result = pb.FrameResult(
             frame_id=frame_id, status=pb.FRAME_STATUS_OK, disparity=map_message(zeros), uncertainty=map_message(zeros)
@@ -204,6 +205,25 @@ def test_unavailable_is_retried_with_the_request_replayed() -> None:
             with pytest.raises(grpc.RpcError) as raw:
                 call(pb.PredictRequest(frame=frame_message(big_frame("c"))), timeout=60)
         assert raw.value.code() == grpc.StatusCode.UNAVAILABLE and flaky.attempts["c"] == 1
+    finally:
+        flaky.close()
+
+
+def test_a_server_side_cancel_is_retried() -> None:
+    # what a stopping replica gives a call that reached it as its gRPC server stopped
+    flaky = FlakyServer(failures=1, code=grpc.StatusCode.CANCELLED)
+    try:
+        with StereoClient(f"127.0.0.1:{flaky.port}", plaintext=True) as client:
+            assert client.predict(big_frame("x"), timeout=60).ok
+        assert flaky.attempts["x"] == 2
+        # other failures are the caller's to see: an invalid frame is not resent
+        invalid = FlakyServer(failures=1, code=grpc.StatusCode.INVALID_ARGUMENT)
+        try:
+            with StereoClient(f"127.0.0.1:{invalid.port}", plaintext=True) as client, pytest.raises(StereoClientError):
+                client.predict(big_frame("y"), timeout=60)
+            assert invalid.attempts["y"] == 1
+        finally:
+            invalid.close()
     finally:
         flaky.close()
 

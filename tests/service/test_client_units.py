@@ -10,6 +10,7 @@ import sys
 from datetime import datetime, timezone
 from pathlib import Path
 
+import grpc
 import pytest
 
 from service.client import HttpStereoClient, StereoClient, TlsConfig, TlsConfigError
@@ -138,7 +139,7 @@ def test_service_config_balances_and_retries_unary_calls_only() -> None:
     (method,) = config["methodConfig"]
     assert sorted(n["method"] for n in method["name"]) == ["GetModelInfo", "Predict"]
     policy = method["retryPolicy"]
-    assert policy["maxAttempts"] == 3 and policy["retryableStatusCodes"] == ["UNAVAILABLE"]
+    assert policy["maxAttempts"] == 3 and policy["retryableStatusCodes"] == ["UNAVAILABLE", "CANCELLED"]
     assert policy["initialBackoff"] == "0.5s" and policy["backoffMultiplier"] == 2
     assert service_config(max_attempts=9)["methodConfig"][0]["retryPolicy"]["maxAttempts"] == 5  # gRPC's cap
     assert "methodConfig" not in service_config(max_attempts=1, load_balancing="pick_first")
@@ -177,3 +178,59 @@ def test_the_client_package_imports_nothing_of_the_server() -> None:
     done = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == "[]", done.stdout
+
+
+# ----------------------------------------------------------------------------- grpc.aio's lost stream status
+
+
+class _Rpc(grpc.RpcError):
+    def __init__(self, code: grpc.StatusCode, details: str, trailers: tuple[tuple[str, str], ...] = ()) -> None:
+        self._code, self._details, self._trailers = code, details, trailers
+
+    def code(self) -> grpc.StatusCode:
+        return self._code
+
+    def details(self) -> str:
+        return self._details
+
+    def trailing_metadata(self) -> tuple[tuple[str, str], ...]:
+        return self._trailers
+
+
+@pytest.mark.parametrize(
+    ("probe", "answered", "expect"),
+    [
+        # the stream's status was lost; the probe's own error says why (here: the service draining)
+        (
+            _Rpc(grpc.StatusCode.UNAVAILABLE, "draining", (("cfnet-error", "draining"),)),
+            False,
+            ("UNAVAILABLE", "draining"),
+        ),
+        # the probe succeeds: the server is up and refused the stream: retryable
+        (None, False, ("UNAVAILABLE", "stream_refused")),
+        # after an answer the INTERNAL is the stream's own and is kept
+        (None, True, ("INTERNAL", "")),
+    ],
+)
+def test_async_stream_recovers_the_status_grpc_aio_loses(
+    probe: _Rpc | None, answered: bool, expect: tuple[str, str]
+) -> None:
+    import asyncio
+
+    from service.client import AsyncStereoClient
+
+    async def run() -> tuple[str, str]:
+        client = AsyncStereoClient("127.0.0.1:1", plaintext=True)
+
+        async def model_info(*_: object, **__: object) -> object:
+            if probe is not None:
+                raise probe
+            return object()
+
+        client._model = model_info
+        lost = _Rpc(grpc.StatusCode.INTERNAL, "Internal error from Core")
+        error = await client._stream_error(lost, answered)
+        await client.close()
+        return error.code, error.reason
+
+    assert asyncio.run(run()) == expect

@@ -12,6 +12,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import grpc
@@ -50,6 +51,13 @@ def _wait_for_log(proc: ServiceProcess, text: str, timeout: float = 60.0) -> Non
     while text not in proc.log():
         assert time.monotonic() < end, f"{text!r} not in the log after {timeout} s:\n{proc.log()}"
         assert proc.proc.poll() is None or text in proc.log(), proc.log()
+        time.sleep(0.02)
+
+
+def _wait_until(condition: Callable[[], bool], timeout: float = 120.0) -> None:
+    end = time.monotonic() + timeout
+    while not condition():
+        assert time.monotonic() < end, f"not true after {timeout} s"
         time.sleep(0.02)
 
 
@@ -187,7 +195,9 @@ async def test_sigterm_finishes_a_sequence_call_that_arrived_before_it(tmp_path:
         await asyncio.to_thread(proc.wait_ready)
         async with grpc.aio.insecure_channel(proc.grpc_target) as channel:
             call = channel.stream_unary(f"/{SERVICE_NAME}/PredictSequence")()
-            await asyncio.wait_for(call.initial_metadata(), 60)  # the server's handler runs: admitted
+            # the handler runs (admitted) once its first frame has run; headers come only with the answer
+            await call.write(_sequence_request(400))
+            await asyncio.to_thread(_wait_until, lambda: 400 in ran(proc))
             proc.proc.send_signal(signal.SIGTERM)
             await asyncio.to_thread(_wait_for_log, proc, DRAINING_LOG)
             assert "finishing 1 accepted" in proc.log()
@@ -198,7 +208,7 @@ async def test_sigterm_finishes_a_sequence_call_that_arrived_before_it(tmp_path:
             # with the status robots retry elsewhere, not grpc's CANCELLED of a stopping server.
             assert info.value.code() == grpc.StatusCode.UNAVAILABLE, info.value
             assert dict(info.value.trailing_metadata() or ())["cfnet-error"] == "draining"
-            for marker_id in (400, 402, 403):
+            for marker_id in (402, 403):  # sent after the drain began
                 await call.write(_sequence_request(marker_id))
             await call.done_writing()
             response = pb.PredictSequenceResponse.FromString(await asyncio.wait_for(call, 120))
