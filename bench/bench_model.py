@@ -35,7 +35,6 @@ def left_batch(args: argparse.Namespace, h: int, w: int) -> tuple:
 
 def _one(size: str, args: argparse.Namespace) -> dict:
     os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))
-    import numpy as np
     import torch
 
     from model.predictor import Predictor, PredictorConfig
