@@ -82,7 +82,6 @@ def accuracy(args: argparse.Namespace) -> list[dict[str, object]]:
     from model.preprocess import crop_top_right, pad_top_right, to_normalized_tensor
 
     torch.set_num_threads(args.threads)
-    torch.set_flush_denormal(True)  # as the bf16 predictor does; only values below 1.2e-38 change
     rows: list[dict[str, object]] = []
 
     def variants(net: CFNet, lp: torch.Tensor, rp: torch.Tensor) -> dict[str, np.ndarray]:

@@ -179,11 +179,6 @@ class Predictor:
         )
         if self.precision_note:
             logger.warning("%s", self.precision_note)
-        cpu_bf16 = self.device == "cpu" and self.precision == "bf16"
-        if cpu_bf16:
-            # bf16 keeps fp32's exponent range, denormals included; flushing them (FTZ/DAZ) only
-            # changes values below 1.2e-38 and keeps oneDNN's kernels off their slow path
-            torch.set_flush_denormal(True)
         if config.optimize:
             # bf16: the fast path's mixed precision, on a CPU (oneDNN) and on a GPU (cuDNN) alike
             dtype = torch.bfloat16 if self.precision == "bf16" else torch.float32

@@ -216,6 +216,9 @@ def test_predictor_runs_bf16_where_native() -> None:
     for asked in ("bf16", "auto"):
         p = Predictor(PredictorConfig(max_disparity=64, precision=asked, allow_random_weights=True, num_threads=1))
         assert p.precision == "bf16" and p.precision_note is None
+        # no process-wide float state is touched (flushing denormals would change every other
+        # fp32 computation of the process, e.g. a reference predictor's in a test)
+        assert float(torch.tensor([1e-39]) * 1.0) != 0.0
         rng = np.random.default_rng(0)
         left = rng.integers(0, 256, (70, 100, 3), dtype=np.uint8)
         out = p.predict(left, np.roll(left, -2, axis=1))
