@@ -59,7 +59,8 @@ services:
       - no-new-privileges:true
     # A replica whose process dies is started again (docker stop / compose stop are not deaths).
     restart: unless-stopped
-    # > CFNET_SHUTDOWN_GRACE_S (130 s): SIGTERM drains accepted requests before the kill.
+    # > CFNET_SHUTDOWN_DELAY_S + CFNET_SHUTDOWN_GRACE_S (3 + 130 s): after SIGTERM readiness goes
+    # off while requests are still served (the edge stops routing here), then accepted ones drain.
     stop_grace_period: 140s
     healthcheck:
       test: ["CMD", "python", "/usr/local/bin/cfnet-healthcheck"]

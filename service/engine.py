@@ -168,6 +168,7 @@ class Engine:
         self._on_fatal = on_fatal
         self._batch_ids = itertools.count(1)
         self._draining = False
+        self._leaving = False
         #: Requests admitted and not yet released (see :class:`Admission`).
         self._admitted = 0
         self._started = False
@@ -251,8 +252,26 @@ class Engine:
 
     @property
     def ready(self) -> bool:
-        """A worker is warm and the engine is not draining."""
-        return not self._draining and any(w.ready for w in self.workers)
+        """A worker is warm and the engine is neither leaving nor draining."""
+        return not self._leaving and not self._draining and any(w.ready for w in self.workers)
+
+    @property
+    def leaving(self) -> bool:
+        """Readiness is off for the shutdown delay, but requests are still admitted (see begin_leave)."""
+        return self._leaving and not self._draining
+
+    def begin_leave(self) -> None:
+        """Turn readiness off and keep serving: the first step of a shutdown.
+
+        Load balancers (the edge's watcher, Kubernetes endpoints) stop sending new requests once
+        readiness is off, but only after their next check; requests that still arrive in between
+        are served, not refused, until :meth:`begin_drain`.
+        """
+        if self._leaving:
+            return
+        self._leaving = True
+        logger.info("leaving: readiness off, still serving until the drain begins")
+        self._notify()
 
     @property
     def draining(self) -> bool:

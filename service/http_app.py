@@ -505,7 +505,12 @@ def create_app(engine: InferenceEngine, metrics: Metrics, settings: Settings) ->
     async def readyz() -> Response:
         if engine.ready:
             return JSONResponse({"status": "ready"})
-        reason = "draining" if engine.draining else "no worker is ready (loading, warming up or restarting)"
+        if engine.draining:
+            reason = "draining"
+        elif getattr(engine, "leaving", False):
+            reason = "shutting down: serving the last requests while load balancers update"
+        else:
+            reason = "no worker is ready (loading, warming up or restarting)"
         return JSONResponse({"error": "not_ready", "detail": reason}, status_code=503)
 
     @app.get("/v1/model", summary="The model served: architecture, weights, devices, batching")

@@ -5,9 +5,11 @@ picked, released and bound again, which another process could take in between). 
 listen, the log says ``listening: HTTP <host>:<port>, gRPC <host>:<port>`` and, with
 ``port_file``, the same goes into that file as JSON, written atomically (see :func:`write_port_file`).
 
-Drain: SIGTERM (or SIGINT) turns readiness and gRPC health off and refuses new requests; every
-request the transports had begun to receive by then is admitted (see
-:class:`service.engine.Admission`) and finishes within ``shutdown_grace_s``.
+Shutdown: SIGTERM (or SIGINT) turns readiness and gRPC health off at once and keeps serving for
+``shutdown_delay_s``, so that load balancers, which notice readiness only at their next check,
+stop sending before anything is refused. Then the drain refuses new requests; every request the
+transports had begun to receive by then is admitted (see :class:`service.engine.Admission`) and
+finishes within ``shutdown_grace_s``. A second signal during the delay drains at once.
 """
 
 from __future__ import annotations
@@ -98,9 +100,12 @@ class DrainingServer(uvicorn.Server):
                 loop.remove_signal_handler(sig)
 
     def handle_exit(self, sig: int, frame: FrameType | None) -> None:
-        logger.info("received %s: draining", signal.Signals(sig).name)
+        logger.info("received %s", signal.Signals(sig).name)
         self._on_signal(sig)
-        super().handle_exit(sig, frame)
+
+    def stop_serving(self) -> None:
+        """uvicorn's own shutdown: stop accepting connections, finish the open ones."""
+        super().handle_exit(signal.SIGTERM, None)
 
 
 async def serve(settings: Settings, *, predictor_module: str = DEFAULT_PREDICTOR) -> int:
@@ -138,11 +143,24 @@ async def serve(settings: Settings, *, predictor_module: str = DEFAULT_PREDICTOR
     )
     loop = asyncio.get_running_loop()
 
+    delayed_drain: asyncio.TimerHandle | None = None
+
     def drain() -> None:
+        logger.info("draining")
         engine.begin_drain()
         grpc_front.begin_shutdown()
+        assert server is not None
+        server.stop_serving()
 
     def on_signal(sig: int) -> None:
+        nonlocal delayed_drain
+        if delayed_drain is None and settings.shutdown_delay_s > 0:
+            engine.begin_leave()
+            logger.info("readiness off; draining in %.1f s", settings.shutdown_delay_s)
+            delayed_drain = loop.call_later(settings.shutdown_delay_s, drain)
+            return
+        if delayed_drain is not None:
+            delayed_drain.cancel()
         # The drain (readiness off, admission refused) runs one loop iteration after the signal's
         # handler: a request whose headers uvicorn parsed before the signal (a task created, its
         # first step queued) or a gRPC call that arrived before it then takes its admission first,

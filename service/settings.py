@@ -136,6 +136,13 @@ class Settings(BaseSettings):
         1, ge=1, le=8, description="batches handed to one worker at a time (>1 overlaps IPC with compute, and "
         "on CUDA the next batch's upload with the current forward)"
     )
+    shutdown_delay_s: float = Field(
+        3.0,
+        ge=0,
+        le=300,
+        description="after SIGTERM, readiness is off but requests are still served for this long, so load balancers "
+        "stop sending before anything is refused (the edge checks every second); then the drain begins",
+    )
     shutdown_grace_s: float = Field(130.0, ge=0, description="longest SIGTERM waits for accepted requests to finish")
     grpc_max_message_bytes: int = Field(
         64 * 1024 * 1024,

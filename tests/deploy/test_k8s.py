@@ -241,7 +241,8 @@ def test_grace_period_covers_prestop_and_the_longest_accepted_request(
     # A request accepted in the last moment before SIGTERM may run max_timeout_s; SIGTERM waits
     # shutdown_grace_s for accepted requests; then the workers stop.
     assert settings.shutdown_grace_s >= settings.max_timeout_s
-    assert grace >= sleep + max(settings.shutdown_grace_s, settings.max_timeout_s) + 10, (grace, sleep, settings)
+    longest = max(settings.shutdown_grace_s, settings.max_timeout_s)
+    assert grace >= sleep + settings.shutdown_delay_s + longest + 10, (grace, sleep, settings)
     # The endpoints must be gone before SIGTERM: a few readiness periods of sleep.
     assert sleep >= 2 * c["readinessProbe"]["periodSeconds"]
     # A rollout waits for a new pod to warm up before it calls the rollout stuck.

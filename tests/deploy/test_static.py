@@ -128,7 +128,7 @@ def test_nginx_limits_follow_the_service_settings() -> None:
     assert grpc_read and int(grpc_read.group(1)) > fields["max_timeout_s"].default
     compose = yaml.safe_load((REPO / "docker-compose.yml").read_text())
     grace = compose["services"]["cfnet"]["stop_grace_period"]
-    assert int(grace.rstrip("s")) > fields["shutdown_grace_s"].default
+    assert int(grace.rstrip("s")) > fields["shutdown_delay_s"].default + fields["shutdown_grace_s"].default
 
 
 #: Every status nginx itself produces, and the status and gRPC code its JSON / gRPC answer has.

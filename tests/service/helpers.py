@@ -31,6 +31,8 @@ BASE_ENV = {
     "CFNET_WARMUP_WIDTH": "128",
     "CFNET_DECODE_THREADS": "2",
     "CFNET_LOG_LEVEL": "info",
+    # the drain tests send SIGTERM and expect refusals at once; the delay has its own test
+    "CFNET_SHUTDOWN_DELAY_S": "0",
 }
 
 

@@ -220,3 +220,45 @@ async def test_sigterm_finishes_a_sequence_call_that_arrived_before_it(tmp_path:
         assert ran(proc) & {400, 401, 402, 403} == {400, 402, 403}
     finally:
         await asyncio.to_thread(proc.stop)
+
+
+def test_sigterm_turns_readiness_off_then_serves_for_the_shutdown_delay(tmp_path: Path) -> None:
+    """shutdown_delay_s: readiness (HTTP and gRPC health) goes off at SIGTERM, but requests that
+    still come while load balancers catch up are served, over HTTP and gRPC; only then the drain
+    refuses new ones."""
+    from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+    proc = fake_server(tmp_path, fake_delay_s="0.05", shutdown_delay_s="10")
+    try:
+        proc.wait_ready()
+        channel = grpc.insecure_channel(proc.grpc_target)
+        health = health_pb2_grpc.HealthStub(channel)
+        predict = channel.unary_unary(f"/{SERVICE_NAME}/Predict")
+        check = health_pb2.HealthCheckRequest(service=SERVICE_NAME)
+        assert health.Check(check, timeout=30).status == health_pb2.HealthCheckResponse.SERVING
+        t_signal = time.monotonic()
+        proc.proc.send_signal(signal.SIGTERM)
+        with httpx.Client(base_url=proc.url, timeout=30) as client:
+            _wait_until(lambda: client.get("/readyz").status_code == 503, timeout=30)
+            assert "shutting down" in client.get("/readyz").json()["detail"]
+            assert health.Check(check, timeout=30).status == health_pb2.HealthCheckResponse.NOT_SERVING
+            # still served: a new HTTP request and a new gRPC call after the signal
+            left, right = pair(310)
+            r = client.post("/disparity", files=pair_files(left, right))
+            assert r.status_code == 200, r.text
+            np.testing.assert_array_equal(load_npz(r.content)["disparity"], left[..., 0].astype(np.float32))
+            answer = pb.PredictResponse.FromString(predict(_predict_request(311), timeout=30))
+            assert answer.result.status == pb.FRAME_STATUS_OK
+            assert time.monotonic() - t_signal < 10, "the checks took longer than the delay: inconclusive"
+            assert DRAINING_LOG not in proc.log()
+            _wait_for_log(proc, DRAINING_LOG, timeout=60)  # then the drain refuses
+            try:
+                late = client.post("/disparity", files=pair_files(*pair(312)))
+                assert late.status_code == 503 and late.json()["error"] == "draining", late.text
+            except httpx.TransportError:
+                pass  # or no longer listening at all
+        channel.close()
+        assert proc.proc.wait(timeout=120) == 0, proc.log()
+        assert ran(proc) & {310, 311, 312} == {310, 311}
+    finally:
+        proc.stop()
