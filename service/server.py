@@ -1,9 +1,13 @@
 """Run the front-end: the engine and the HTTP app in one asyncio loop, with a draining SIGTERM.
 
 Ports: with ``http_port``/``grpc_port`` 0 each server binds a free port itself (no port is
-picked, released and bound again, which another process could take in between). Once both
-listen, the log says ``listening: HTTP <host>:<port>, gRPC <host>:<port>`` and, with
-``port_file``, the same goes into that file as JSON, written atomically (see :func:`write_port_file`).
+picked, released and bound again, which another process could take in between). HTTP listens at
+once (health, readiness, metrics during the warm-up); gRPC binds and listens only once a worker
+is first ready, so that a starting or restarted replica refuses gRPC connections, which proxies
+and clients retry elsewhere, instead of answering calls UNAVAILABLE inside a response no proxy
+can resend. Once both listen, the log says ``listening: HTTP <host>:<port>, gRPC <host>:<port>``
+and, with ``port_file``, the same goes into that file as JSON, written atomically (see
+:func:`write_port_file`).
 
 Shutdown: SIGTERM (or SIGINT) turns readiness and gRPC health off at once and keeps serving for
 ``shutdown_delay_s``, so that load balancers, which notice readiness only at their next check,
@@ -38,6 +42,7 @@ logger = logging.getLogger(__name__)
 
 EXIT_WORKER_FAILED = 1
 EXIT_PORT_FILE_FAILED = 1
+EXIT_GRPC_FAILED = 1
 
 
 def write_port_file(path: Path, ports: dict[str, Any]) -> None:
@@ -115,22 +120,26 @@ async def serve(settings: Settings, *, predictor_module: str = DEFAULT_PREDICTOR
     """
     # Imported here, not at module level: it generates the gRPC stubs from proto/ when they are
     # missing or stale (a fresh clone), which belongs to the start of the server.
-    from service.grpc_server import create_grpc_server
+    from service.grpc_server import GrpcFrontEnd
 
     metrics = Metrics()
     exit_code = 0
     server: DrainingServer | None = None
 
-    def on_fatal(message: str) -> None:
+    def stop_with(code: int, message: str) -> None:
         nonlocal exit_code
         logger.critical("stopping: %s", message)
-        exit_code = EXIT_WORKER_FAILED
+        exit_code = code
         if server is not None:
             server.should_exit = True
 
+    def on_fatal(message: str) -> None:
+        stop_with(EXIT_WORKER_FAILED, message)
+
     engine = Engine(settings, metrics, on_fatal=on_fatal, predictor_module=predictor_module)
     app = create_app(engine, metrics, settings)
-    grpc_front, grpc_port = await create_grpc_server(engine, metrics, settings)
+    grpc_front = GrpcFrontEnd(engine, metrics, settings)
+    grpc_started = False
     config = uvicorn.Config(
         app,
         host=settings.host,
@@ -148,7 +157,8 @@ async def serve(settings: Settings, *, predictor_module: str = DEFAULT_PREDICTOR
     def drain() -> None:
         logger.info("draining")
         engine.begin_drain()
-        grpc_front.begin_shutdown()
+        if grpc_started:
+            grpc_front.begin_shutdown()
         assert server is not None
         server.stop_serving()
 
@@ -168,32 +178,59 @@ async def serve(settings: Settings, *, predictor_module: str = DEFAULT_PREDICTOR
         loop.call_soon(drain)
 
     wrote_port_file = False
+    http_port: int | None = None
 
-    def on_listening(http_sockets: Sequence[socket.socket]) -> None:
-        nonlocal wrote_port_file, exit_code
-        # With a host of several addresses (and port 0) each may get its own port: report the first.
-        http_port = int(http_sockets[0].getsockname()[1]) if http_sockets else settings.http_port
-        logger.info("listening: HTTP %s:%d, gRPC %s:%d", settings.host, http_port, settings.host, grpc_port)
+    def report_ports() -> None:
+        """Once both listen: the log line and the port file."""
+        nonlocal wrote_port_file
+        if http_port is None or not grpc_started:
+            return
+        logger.info("listening: HTTP %s:%d, gRPC %s:%d", settings.host, http_port, settings.host, grpc_front.port)
         if settings.port_file is None:
             return
-        ports = {"pid": os.getpid(), "host": settings.host, "http_port": http_port, "grpc_port": grpc_port}
+        ports = {"pid": os.getpid(), "host": settings.host, "http_port": http_port, "grpc_port": grpc_front.port}
         try:
             write_port_file(settings.port_file, ports)
             wrote_port_file = True
         except OSError as exc:
-            logger.critical("stopping: cannot write the port file %s: %s", settings.port_file, exc)
-            exit_code = EXIT_PORT_FILE_FAILED
-            assert server is not None
-            server.should_exit = True
+            stop_with(EXIT_PORT_FILE_FAILED, f"cannot write the port file {settings.port_file}: {exc}")
+
+    def on_listening(http_sockets: Sequence[socket.socket]) -> None:
+        nonlocal http_port
+        # With a host of several addresses (and port 0) each may get its own port: report the first.
+        http_port = int(http_sockets[0].getsockname()[1]) if http_sockets else settings.http_port
+        logger.info("HTTP listening on %s:%d; gRPC listens once a worker is ready", settings.host, http_port)
+        report_ports()
+
+    grpc_starting: asyncio.Task[None] | None = None
+
+    async def start_grpc() -> None:
+        nonlocal grpc_started
+        try:
+            grpc_front.bind()
+            await grpc_front.start()
+        except Exception as exc:
+            stop_with(EXIT_GRPC_FAILED, f"the gRPC server cannot start: {exc}")
+            return
+        grpc_started = True
+        report_ports()
+
+    def on_engine_change() -> None:
+        nonlocal grpc_starting
+        if grpc_starting is None and engine.ready:
+            grpc_starting = loop.create_task(start_grpc(), name="cfnet-grpc-start")
 
     server = DrainingServer(config, on_signal=on_signal, on_listening=on_listening)
+    engine.add_listener(on_engine_change)
     await engine.start()
-    await grpc_front.start()
     try:
         await server.serve()
     finally:
         try:
-            await grpc_front.stop()
+            if grpc_starting is not None:
+                await grpc_starting
+            if grpc_started:
+                await grpc_front.stop()
             await engine.shutdown()
         finally:
             # Last: while it drains, the process still listens on what the file says.

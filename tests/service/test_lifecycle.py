@@ -262,3 +262,26 @@ def test_sigterm_turns_readiness_off_then_serves_for_the_shutdown_delay(tmp_path
         assert ran(proc) & {310, 311, 312} == {310, 311}
     finally:
         proc.stop()
+
+
+def test_grpc_listens_only_once_a_worker_is_ready(tmp_path: Path) -> None:
+    """During the warm-up HTTP answers (readiness 503, metrics) but gRPC is not listening yet: a
+    starting or restarted replica refuses gRPC connections, which proxies resend elsewhere,
+    rather than answering UNAVAILABLE inside a 200 response that no proxy can resend."""
+    proc = fake_server(tmp_path, fake_delay_s="6")  # the warm-up forward takes 6 s
+    try:
+        _wait_for_log(proc, "HTTP listening on", timeout=120)
+        found = re.search(r"HTTP listening on 127\.0\.0\.1:(\d+)", proc.log())
+        assert found, proc.log()
+        warming = httpx.get(f"http://127.0.0.1:{found.group(1)}/readyz", timeout=30, trust_env=False)
+        if DRAINING_LOG not in proc.log() and "ready on" not in proc.log():
+            assert warming.status_code == 503, warming.text
+            assert "gRPC listening" not in proc.log() and not proc.port_file.exists()
+        proc.wait_ready()
+        log = proc.log()
+        assert log.index("worker 0 ready on") < log.index("gRPC listening on"), log
+        with grpc.insecure_channel(proc.grpc_target) as channel:
+            answer = channel.unary_unary(f"/{SERVICE_NAME}/Predict")(_predict_request(320), timeout=60)
+        assert pb.PredictResponse.FromString(answer).result.status == pb.FRAME_STATUS_OK
+    finally:
+        proc.stop()
