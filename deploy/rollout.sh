@@ -10,23 +10,26 @@
 #      running ones stay as they are),
 #   2. wait until Docker calls it healthy (/readyz: a worker is warm),
 #   3. wait until the edge routes to it (the edge adds a replica once its /readyz answers),
-#   4. cordon one old replica at the edge (it gets no new request; the ones it has go on) and
-#      wait until the edge has reloaded without it,
+#   4. cordon one old replica at the edge (it gets no new request; the ones it has go on),
+#      wait until the edge has reloaded without it and until nginx's workers from before the
+#      reload have exited (they route by their old list; bounded by the edge's keepalive_time),
 #   5. stop it with the drain grace (SIGTERM: accepted requests finish, streams end after their
 #      received frames) and remove it, so that compose neither counts nor restarts it.
 # Then every replica runs the new image. Put CFNET_IMAGE=<new image> into .env afterwards, or
 # the next `docker compose up` goes back to the old one.
 #
 # Environment: COMPOSE (default `docker compose`), COMPOSE_FILE and COMPOSE_PROJECT_NAME (read by
-# compose itself), STOP_TIMEOUT_S (140 = compose's stop_grace_period), HEALTHY_TIMEOUT_S (600).
+# compose itself), STOP_TIMEOUT_S (140 = compose's stop_grace_period), HEALTHY_TIMEOUT_S (600),
+# OLD_WORKERS_TIMEOUT_S (90).
 set -euo pipefail
 
 new="${1:-}"
-[ -n "$new" ] || { sed -n '2,24p' "$0" >&2; exit 2; }
+[ -n "$new" ] || { sed -n '2,23p' "$0" >&2; exit 2; }
 read -r -a compose <<<"${COMPOSE:-docker compose}"
 DOCKER="${DOCKER:-$( [ -x /usr/bin/docker ] && echo /usr/bin/docker || command -v docker )}"
 stop_timeout="${STOP_TIMEOUT_S:-140}"
 healthy_timeout="${HEALTHY_TIMEOUT_S:-600}"
+old_workers_timeout="${OLD_WORKERS_TIMEOUT_S:-90}"
 
 say() { echo "rollout: $*" >&2; }
 replicas() { "${compose[@]}" ps -q cfnet; }
@@ -55,6 +58,20 @@ wait_routed() {
             [ $SECONDS -lt $deadline ] || { say "the edge does not route to $ip after 60 s"; return 1; }
             sleep 0.5
         done
+    done
+}
+
+# nginx workers from before the reloads: they still route by the list they started with.
+old_workers() {
+    "$DOCKER" exec "$edge" sh -c 'for f in /proc/[0-9]*/cmdline; do tr "\0" " " <"$f"; echo; done 2>/dev/null' |
+        grep -c "worker process is shutting down" || true
+}
+
+wait_old_workers() {
+    local deadline=$((SECONDS + old_workers_timeout)) n
+    while n="$(old_workers)" && [ "$n" -gt 0 ]; do
+        [ $SECONDS -lt $deadline ] || { say "$n old nginx worker(s) still open after ${old_workers_timeout} s (long streams): stopping anyway, the drain ends them"; return 0; }
+        sleep 1
     done
 }
 
@@ -89,6 +106,9 @@ for id in "${old[@]}"; do
         "$DOCKER" exec "$edge" sh -c "echo $ip >>\"\${EDGE_CORDON:-/run/cfnet-edge/cordon}\""
     done
     wait_unrouted "$ips"
+    # An old worker keeps the connections it had (each takes new calls for up to the edge's
+    # keepalive_time, 30 s) and routes them by its old list, which has this replica.
+    wait_old_workers
     "$DOCKER" stop -t "$stop_timeout" "$id" >/dev/null
     "$DOCKER" rm "$id" >/dev/null
     # the address is free again: a later replica may get it

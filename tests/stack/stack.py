@@ -369,6 +369,10 @@ class Load:
                 with self._lock:
                     self.outcomes.append(outcome)
                 i += 1
+                if not outcome.ok:
+                    # as a robot would: a failed call is counted, then a short pause before the next
+                    # (without it, a fast failure turns into a burst into the edge's rate limit)
+                    self._stop.wait(0.25)
 
     def __enter__(self) -> Load:
         for n, kind in enumerate(self.kinds):

@@ -202,6 +202,22 @@ def test_the_edge_refuses_robots_without_a_fleet_certificate_in_json(stack: Stac
 # ----------------------------------------------------------------------------- under load
 
 
+def edge_story(stack: Stack) -> str:
+    """The edge's routing decisions and upstream errors, and each replica's lifecycle lines, for a
+    failure message (the access log lines are left out)."""
+    keep = ("cfnet-edge", "listening", "draining", "leaving", "ready on", "received SIG")
+    edge = [line for line in stack.logs("nginx", 100000).splitlines() if "cfnet-edge" in line or "emerg" in line]
+    replicas = [line for line in stack.logs("cfnet", 100000).splitlines() if any(k in line for k in keep)]
+    errors = [line for line in stack.logs("nginx", 100000).splitlines() if "upstream" in line and "[error]" in line]
+    errors = errors[:5] + errors[-10:] if len(errors) > 15 else errors
+    edge_id = stack.compose("ps", "-q", "nginx").strip()
+    show = "grep -n 'server ' /etc/nginx/nginx.conf; ps -ef"
+    state = stack.docker_cmd("exec", edge_id, "sh", "-c", show, check=False)
+    clock = f"wall clock {time.strftime('%H:%M:%S', time.gmtime())} UTC = monotonic {time.monotonic():.1f}"
+    return "\n".join([clock, "edge watcher:", *edge[-40:], "replicas:", *replicas[-40:], "edge errors:", *errors,
+                      "edge state now:", state])  # fmt: skip
+
+
 def test_stop_upgrade_kill_crash_rate_limit_and_all_down_under_load(stack: Stack) -> None:
     report = Report()
     first, second = stack.replicas()
@@ -216,7 +232,7 @@ def test_stop_upgrade_kill_crash_rate_limit_and_all_down_under_load(stack: Stack
         t1 = time.monotonic()
         stopped = between(load.snapshot(), t0 - 1, t1)
         report.add(summary("docker stop of one of two replicas", stopped))
-        assert all(o.ok for o in stopped), [o for o in stopped if not o.ok]
+        assert all(o.ok for o in stopped), f"{[o for o in stopped if not o.ok][:5]}\n{edge_story(stack)}"
         stack.docker_cmd("start", first)
         stack.wait_serving(2)
 
@@ -232,7 +248,7 @@ def test_stop_upgrade_kill_crash_rate_limit_and_all_down_under_load(stack: Stack
         t1 = time.monotonic()
         upgraded = between(load.snapshot(), t0, t1)
         report.add(summary(f"rolling upgrade of both replicas to {new_tag}", upgraded))
-        assert all(o.ok for o in upgraded), [o for o in upgraded if not o.ok]
+        assert all(o.ok for o in upgraded), f"{[o for o in upgraded if not o.ok][:5]}\n{edge_story(stack)}"
         replicas = stack.wait_serving(2)
         assert {stack.inspect(n, "{{.Image}}") for n in replicas} == {new_id}
         assert not set(replicas) & {first, second}
@@ -255,7 +271,7 @@ def test_stop_upgrade_kill_crash_rate_limit_and_all_down_under_load(stack: Stack
             summary("docker kill of one replica", [o for o in outcomes if o.end >= t_kill and o.start < t1])
             + f" ({len(in_flight)} in flight at the kill)"
         )
-        assert all(o.start < t_kill for o in failed), f"failed after the kill: {failed}"
+        assert all(o.start < t_kill for o in failed), f"failed after the kill: {failed}\n{edge_story(stack)}"
         assert len(failed) <= len(in_flight)
         assert all(o.code in ("HTTP 503", "UNAVAILABLE") for o in failed), failed
         assert all(o.ok for o in after)
@@ -280,7 +296,9 @@ def test_stop_upgrade_kill_crash_rate_limit_and_all_down_under_load(stack: Stack
             + f"; restarted by its policy (RestartCount {restarts} -> {stack.inspect(crashed, '{{.RestartCount}}')}),"
             f" served {served:.0f} requests before, takes traffic again"
         )
-        assert all(o.start < t_crash and o.code in ("HTTP 503", "UNAVAILABLE") for o in crash_failed), crash_failed
+        assert all(o.start < t_crash and o.code in ("HTTP 503", "UNAVAILABLE") for o in crash_failed), (
+            f"{crash_failed}\n{edge_story(stack)}"
+        )
 
     # ---- one robot over its rate limit gets the edge's JSON 429, another keeps getting 200s
     from concurrent.futures import ThreadPoolExecutor
