@@ -153,26 +153,27 @@ def read_model_metadata(path: str) -> dict[str, str]:
 # ------------------------------------------------------------------------ numpy pre/post-processing
 
 
-def as_batch(x: object, name: str, min_side: int) -> np.ndarray:
+def as_batch(x: object, name: str, min_side: int, error: type[ValueError] = BackendInputError) -> np.ndarray:
     """Validate uint8 H×W, H×W×3, B×H×W or B×H×W×3 and return B×H×W×C (C = 1 or 3).
 
-    The same rules and messages as model.predictor; raises :class:`BackendInputError`.
+    The one input check of both predictors (model.predictor passes its own ``InputError``);
+    raises ``error`` (default :class:`BackendInputError`).
     """
     if not isinstance(x, np.ndarray):
-        raise BackendInputError(f"{name} must be a numpy array, got {type(x).__name__}")
+        raise error(f"{name} must be a numpy array, got {type(x).__name__}")
     if x.dtype != np.uint8:
-        raise BackendInputError(f"{name} must be uint8, got {x.dtype}")
+        raise error(f"{name} must be uint8, got {x.dtype}")
     if x.ndim == 3 and x.shape[-1] == 4:
-        raise BackendInputError(f"{name} has 4 channels (RGBA?), shape {x.shape}: send H×W×3 RGB or H×W gray")
+        raise error(f"{name} has 4 channels (RGBA?), shape {x.shape}: send H×W×3 RGB or H×W gray")
     if x.ndim == 2:
         x = x[None, :, :, None]
     elif x.ndim == 3:
         x = x[None] if x.shape[-1] == 3 else x[..., None]
     elif x.ndim != 4 or x.shape[-1] not in (1, 3):
-        raise BackendInputError(f"{name} must be H×W, H×W×3, B×H×W or B×H×W×3, got shape {x.shape}")
+        raise error(f"{name} must be H×W, H×W×3, B×H×W or B×H×W×3, got shape {x.shape}")
     h, w = x.shape[1], x.shape[2]
     if h < min_side or w < min_side:
-        raise BackendInputError(f"{name} is {h}×{w}; each side must be at least {min_side} px")
+        raise error(f"{name} is {h}×{w}; each side must be at least {min_side} px")
     return x
 
 

@@ -29,6 +29,7 @@ from typing import Literal, Protocol
 import numpy as np
 import torch
 
+from model.backends import as_batch
 from model.cfnet import CFNet, CFNetOutput
 from model.checkpoint import load_checkpoint, load_into
 from model.config import Activation, CFNetConfig
@@ -112,24 +113,7 @@ class Prediction:
 
 def _as_batch(x: np.ndarray, name: str) -> np.ndarray:
     """Validate uint8 H×W, H×W×3, B×H×W or B×H×W×3 and return B×H×W×C (C = 1 or 3)."""
-    if not isinstance(x, np.ndarray):
-        raise InputError(f"{name} must be a numpy array, got {type(x).__name__}")
-    if x.dtype != np.uint8:
-        raise InputError(f"{name} must be uint8, got {x.dtype}")
-    if x.ndim == 3 and x.shape[-1] == 4:
-        raise InputError(f"{name} has 4 channels (RGBA?), shape {x.shape}: send H×W×3 RGB or H×W gray")
-    if x.ndim == 2:
-        x = x[None, :, :, None]
-    elif x.ndim == 3:
-        x = x[None] if x.shape[-1] == 3 else x[..., None]
-    elif x.ndim != 4 or x.shape[-1] not in (1, 3):
-        raise InputError(f"{name} must be H×W, H×W×3, B×H×W or B×H×W×3, got shape {x.shape}")
-    if x.ndim != 4:
-        raise InputError(f"{name} must be H×W, H×W×3, B×H×W or B×H×W×3, got shape {x.shape}")
-    h, w = x.shape[1], x.shape[2]
-    if h < MIN_SIDE or w < MIN_SIDE:
-        raise InputError(f"{name} is {h}×{w}; each side must be at least {MIN_SIDE} px")
-    return x
+    return as_batch(x, name, MIN_SIDE, InputError)
 
 
 class Predictor:
