@@ -12,6 +12,7 @@ clients and prints the counts.
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import os
@@ -41,6 +42,15 @@ from tests.stack.stack import (
 )
 
 IMAGE = os.environ.get("CFNET_STACK_IMAGE", "cfnet-service:cpu")
+
+
+def shipped_weights_id() -> str:
+    """The weights id the image serves: the first 12 hex digits of the shipped file's sha256 (the
+    image is built from this checkout)."""
+    path = Path(__file__).resolve().parents[2] / "weights" / "cfnet_synthetic.fp16.pt"
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:12]
+
+
 EDGE_IMAGE = os.environ.get("EDGE_NGINX_IMAGE", "cfnet-edge:bookworm")
 PROMETHEUS_IMAGE = os.environ.get("PROMETHEUS_IMAGE", "cfnet-prometheus:bookworm")
 REQUESTED = os.environ.get("CFNET_STACK_TEST") == "1"
@@ -135,7 +145,7 @@ def test_http_every_format_through_the_edge_equals_a_direct_call(stack: Stack) -
         expected = _arrays(direct["http_npz"])
         np.testing.assert_array_equal(result.disparity, expected["disparity"])
         np.testing.assert_array_equal(result.uncertainty, expected["uncertainty"])  # type: ignore[arg-type]
-        assert result.metadata["weights_id"] == "151396a9188a"
+        assert result.metadata["weights_id"] == shipped_weights_id()
         files = {"left": ("left.png", left, "image/png"), "right": ("right.png", right, "image/png")}
         for fmt in formats:
             response = client.client.post("/disparity", files=files, data={"format": fmt})
@@ -166,7 +176,7 @@ def test_grpc_predict_sequence_and_stream_through_the_edge_equal_direct_calls(st
             "grpc_sequence": client.predict_sequence(frames, timeout=60),
             "grpc_stream": list(client.stream_predict(frames, timeout=60)),
         }
-        assert client.model_info()["weights_id"] == "151396a9188a"
+        assert client.model_info()["weights_id"] == shipped_weights_id()
     for method, results in answers.items():
         want = direct[method]
         assert len(results) == len(want) == (1 if method == "grpc_predict" else 3), method
