@@ -1,6 +1,6 @@
 """A picture of what a training recipe's generator makes: left, right and ground-truth disparity.
 
-    python -m model.data.gallery --config configs/photo_cpu.yaml --count 6 --out docs/img/photo_scenes.png
+    python -m model.data.gallery --config configs/photo_cpu.yaml --count 6 --out docs/img/photo_scenes.jpg
 
 Scenes are drawn from the recipe's ``train`` dataset spec (the synthetic generator's own output,
 before the trainer's augmentations), one row per pair; the disparity is colour-mapped from 0 to the
