@@ -228,6 +228,16 @@ def edge_story(stack: Stack) -> str:
                       "edge state now:", state])  # fmt: skip
 
 
+def wait_process_gone(pid: int, timeout: float = 30) -> float:
+    """When the host process ``pid`` has exited (its /proc entry is gone), by time.monotonic()."""
+    deadline = time.monotonic() + timeout
+    while Path(f"/proc/{pid}").exists():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"process {pid} still exists {timeout} s after it was killed")
+        time.sleep(0.002)
+    return time.monotonic()
+
+
 def test_stop_upgrade_kill_crash_rate_limit_and_all_down_under_load(stack: Stack) -> None:
     report = Report()
     first, second = stack.replicas()
@@ -267,21 +277,26 @@ def test_stop_upgrade_kill_crash_rate_limit_and_all_down_under_load(stack: Stack
         # ---- docker kill of one replica: at most the requests in flight fail, 503/UNAVAILABLE
         victim, survivor = replicas
         load.wait_for(8)
+        victim_pid = int(stack.inspect(victim, "{{.State.Pid}}"))
         t_kill = time.monotonic()
         stack.docker_cmd("kill", victim)
+        t_dead = wait_process_gone(victim_pid)
         stack.wait("the edge dropping the killed replica", lambda: stack.address(survivor) == " ".join(
             sorted(stack.routed())), timeout=30)  # fmt: skip
         load.wait_for(12)
         t1 = time.monotonic()
         outcomes = load.snapshot()
-        in_flight = [o for o in outcomes if o.start < t_kill < o.end]
-        after = between(outcomes, t_kill, t1)
+        # In flight: sent before the process was gone (between the signal and its exit its
+        # listening sockets still complete handshakes, and what they take dies with it).
+        in_flight = [o for o in outcomes if o.start < t_dead and o.end > t_kill]
+        after = between(outcomes, t_dead, t1)
         failed = [o for o in outcomes if not o.ok and o.end >= t_kill]
         report.add(
             summary("docker kill of one replica", [o for o in outcomes if o.end >= t_kill and o.start < t1])
-            + f" ({len(in_flight)} in flight at the kill)"
+            + f" ({len(in_flight)} in flight at the kill;"
+            f" the process was gone {1000 * (t_dead - t_kill):.0f} ms after it)"
         )
-        assert all(o.start < t_kill for o in failed), f"failed after the kill: {failed}\n{edge_story(stack)}"
+        assert all(o.start < t_dead for o in failed), f"failed after the kill: {failed}\n{edge_story(stack)}"
         assert len(failed) <= len(in_flight)
         assert all(o.code in ("HTTP 503", "UNAVAILABLE") for o in failed), failed
         assert all(o.ok for o in after)
@@ -292,8 +307,10 @@ def test_stop_upgrade_kill_crash_rate_limit_and_all_down_under_load(stack: Stack
         crashed = victim
         restarts = int(stack.inspect(crashed, "{{.RestartCount}}"))
         served = stack.requests_served(crashed)
+        crashed_pid = int(stack.inspect(crashed, "{{.State.Pid}}"))
         t_crash = time.monotonic()
-        os.kill(int(stack.inspect(crashed, "{{.State.Pid}}")), signal.SIGKILL)
+        os.kill(crashed_pid, signal.SIGKILL)
+        t_gone = wait_process_gone(crashed_pid)
         stack.wait("the restart policy restarting the replica",
                    lambda: int(stack.inspect(crashed, "{{.RestartCount}}")) > restarts, timeout=60)  # fmt: skip
         stack.wait_serving(2)
@@ -305,8 +322,9 @@ def test_stop_upgrade_kill_crash_rate_limit_and_all_down_under_load(stack: Stack
             summary("host kill -9 of a replica's main process", [o for o in outcomes if o.end >= t_crash])
             + f"; restarted by its policy (RestartCount {restarts} -> {stack.inspect(crashed, '{{.RestartCount}}')}),"
             f" served {served:.0f} requests before, takes traffic again"
+            f" (the process was gone {1000 * (t_gone - t_crash):.0f} ms after the signal)"
         )
-        assert all(o.start < t_crash and o.code in ("HTTP 503", "UNAVAILABLE") for o in crash_failed), (
+        assert all(o.start < t_gone and o.code in ("HTTP 503", "UNAVAILABLE") for o in crash_failed), (
             f"{crash_failed}\n{edge_story(stack)}"
         )
 
