@@ -1,4 +1,6 @@
-"""bf16 on the CPU against fp32 and against the reference op order, in one run (README "bf16 on CPUs").
+"""bf16 on the CPU against fp32 and against the reference op order, in one run.
+
+README: "Speed on the CPU, and bf16 on CPUs with AMX".
 
     python bench/bench_cpu_precision.py                       # speed table + accuracy table
     python bench/bench_cpu_precision.py --sizes 128x256 --runs 1 --skip-accuracy   # quick look

@@ -331,8 +331,9 @@ def resolve_precision(asked: str, device: str, force: bool = False) -> tuple[str
       with conversions around fp32 arithmetic, slower than fp32, so fp32 runs instead, unless
       ``force``; bf16 on a GPU runs where CUDA supports it;
     * auto is bf16 where the device runs it natively (AMX / AVX-512-BF16 CPUs, bf16 GPUs), else fp32.
-      On an AMX CPU bf16 is 2-3× faster than fp32 and kept the motorcycle EPE within 0.01 px
-      (README, "bf16 on CPUs"); fp32 stays the default because conformance is defined in fp32.
+      On an AMX CPU the bf16 fast path is 1.8-2.3× faster than the fp32 one at the motorcycle EPE
+      of fp32 within a few hundredths of a pixel (README, "Speed on the CPU, and bf16 on CPUs with
+      AMX"); fp32 stays the default because conformance is defined in fp32.
     """
     if asked in ("fp32", "fp16"):
         return asked, None
