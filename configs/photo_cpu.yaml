@@ -16,7 +16,7 @@ activation: relu             # no Mish switch: see docs/training.md
 switch_to_mish_at: null
 batch_size: 2
 lr: 0.001
-lr_schedule: "3900,4600:2"   # step decay (the reference halves); milestones put where the run ends (set on resume at step ~2430)
+lr_schedule: "3150,3400:2"   # step decay (the reference halves); milestones put where the run ends (set on resume at step 2820)
 schedule_unit: step
 max_steps: 20000             # an upper bound: stopped and resumed across sessions
 
