@@ -117,6 +117,9 @@ class InferenceEngine(Protocol):
     @property
     def draining(self) -> bool: ...
 
+    @property
+    def leaving(self) -> bool: ...
+
     def admit(self) -> Admission: ...
 
     async def infer(

@@ -507,7 +507,7 @@ def create_app(engine: InferenceEngine, metrics: Metrics, settings: Settings) ->
             return JSONResponse({"status": "ready"})
         if engine.draining:
             reason = "draining"
-        elif getattr(engine, "leaving", False):
+        elif engine.leaving:
             reason = "shutting down: serving the last requests while load balancers update"
         else:
             reason = "no worker is ready (loading, warming up or restarting)"

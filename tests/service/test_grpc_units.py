@@ -136,6 +136,7 @@ class FakeEngine:
     def __init__(self) -> None:
         self.ready = True
         self.draining = False
+        self.leaving = False
         self.error: ServiceError | None = None
         self.listeners: list[Callable[[], None]] = []
         self.calls = 0

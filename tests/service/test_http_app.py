@@ -24,6 +24,7 @@ class FakeEngine:
         self.raise_next: ServiceError | None = None
         self.ready = True
         self.draining = False
+        self.leaving = False
         self.calls: list[tuple[InferenceOptions, float, str]] = []
         self.admissions: list[Admission] = []
         self.open_admissions = 0
@@ -131,7 +132,10 @@ def test_admitted_before_the_body_is_read_and_released_after_the_answer(
 def test_readiness_follows_the_engine(app_client: tuple[TestClient, FakeEngine, Metrics]) -> None:
     client, engine, _ = app_client
     assert client.get("/readyz").status_code == 200
-    engine.ready, engine.draining = False, True
+    engine.ready, engine.leaving = False, True
+    r = client.get("/readyz")
+    assert r.status_code == 503 and r.json()["detail"].startswith("shutting down: serving the last requests")
+    engine.draining = True
     r = client.get("/readyz")
     assert r.status_code == 503 and r.json() == {"error": "not_ready", "detail": "draining"}
     assert client.get("/healthz").status_code == 200
