@@ -45,8 +45,8 @@ IMAGE = os.environ.get("CFNET_STACK_IMAGE", "cfnet-service:cpu")
 
 
 def shipped_weights_id() -> str:
-    """The weights id the image serves: the first 12 hex digits of the shipped file's sha256 (the
-    image is built from this checkout)."""
+    """The weights id the stack serves: the first 12 hex digits of the shipped file's sha256 (as
+    model.checkpoint.file_sha256 computes it; compose mounts this checkout's weights/)."""
     path = Path(__file__).resolve().parents[2] / "weights" / "cfnet_synthetic.fp16.pt"
     return hashlib.sha256(path.read_bytes()).hexdigest()[:12]
 
