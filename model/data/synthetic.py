@@ -480,8 +480,16 @@ def _blur(img: np.ndarray, sigma: float) -> np.ndarray:
     k = np.exp(-0.5 * (t / sigma) ** 2)
     k /= k.sum()
     pad = np.pad(img, ((radius, radius), (radius, radius), (0, 0)), mode="edge")
-    tmp = sum(k[i] * pad[:, i : i + img.shape[1]] for i in range(len(k)))
-    return np.asarray(sum(k[i] * tmp[i : i + img.shape[0]] for i in range(len(k))), dtype=np.float32)
+    h, w = img.shape[:2]
+    # separable: along rows, then along columns. Accumulated into arrays (not builtin sum(), whose
+    # int start makes the result's type "array or 0"), in the same order, so the values are unchanged.
+    tmp = np.zeros((pad.shape[0], w, img.shape[2]), dtype=np.float32)
+    for i, kv in enumerate(k):
+        tmp += kv * pad[:, i : i + w]
+    out = np.zeros((h, w, img.shape[2]), dtype=np.float32)
+    for i, kv in enumerate(k):
+        out += kv * tmp[i : i + h]
+    return out
 
 
 def _illumination(rng: np.random.Generator, h: int, w: int, amplitude: float) -> np.ndarray:
