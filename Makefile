@@ -1,15 +1,25 @@
 # The few commands people need; each is one line in the README.
 PY ?= .venv/bin/python
-TORCH ?= torch==2.13.0
+# Every package version comes from a lock file (requirements/lock.sh, `make lock`): the CPU build of
+# torch and every extra for development and CI. A GPU host: make install LOCK=requirements/dev-gpu.lock
+LOCK ?= requirements/dev.lock
+# where pip finds the CPU build of torch (PyPI has none for Linux; its hash is in the lock)
+TORCH_FIND_LINKS ?= /opt/wheels
 
 .PHONY: install serve test lint typecheck bench bench-service gpu-check proto deploy-check image image-gpu lock stack-test clean
 
-# A fresh virtual environment with the CPU build of torch (pinned for development and CI) and every
-# extra. A GPU host installs its CUDA build of torch first and runs `make install TORCH=torch`.
-.venv/.installed: pyproject.toml
-	python3 -m venv .venv
-	.venv/bin/pip install -q --upgrade pip
-	.venv/bin/pip install -q "$(TORCH)" -e '.[dev]'
+# A fresh virtual environment exactly as the lock says: pinned, hash-checked (pip refuses anything
+# unlisted or with another hash), then this project editable without build isolation (its build
+# requirements are in the lock too, so no build step fetches an unpinned setuptools).
+PYTHON ?= python3
+
+.venv/.installed: pyproject.toml $(LOCK)
+	@$(PYTHON) -c 'import sys; sys.exit(sys.version_info[:2] != (3, 11))' || \
+		{ echo "the lock files are for CPython 3.11: PYTHON=python3.11 make install" >&2; exit 1; }
+	$(PYTHON) -m venv .venv
+	.venv/bin/pip install -q --require-hashes --no-deps --find-links "$(TORCH_FIND_LINKS)" -r "$(LOCK)"
+	.venv/bin/pip install -q --no-deps --no-build-isolation -e .
+	.venv/bin/pip check >/dev/null || { .venv/bin/pip check; exit 1; }
 	$(PY) -m service.proto_gen
 	touch $@
 
@@ -21,8 +31,9 @@ serve: .venv/.installed  ## run the service on its default configuration (shippe
 test: .venv/.installed  ## the whole test suite, as CI runs it
 	OMP_WAIT_POLICY=PASSIVE $(PY) -m pytest -q
 
-lint: .venv/.installed
-	$(PY) -m ruff check model service tests bench deploy
+lint: .venv/.installed  ## ruff, and the lock files against pyproject.toml
+	$(PY) -m ruff check model service tests bench deploy requirements
+	$(PY) requirements/check_lock.py check
 
 typecheck: .venv/.installed
 	$(PY) -m mypy model service
@@ -57,9 +68,8 @@ image:  ## the CPU image cfnet-service:cpu (torch 2.13.0+cpu from docker/require
 image-gpu:  ## the GPU image cfnet-service:gpu (PyPI's CUDA torch from docker/requirements/gpu.lock)
 	$(IMAGE_ENV) bash docker/build.sh gpu $(IMAGE):gpu
 
-lock: .venv/.installed  ## regenerate docker/requirements/*.lock from pyproject.toml (uv, with hashes)
-	$(PY) -m pip install -q "uv==0.13.15"
-	bash docker/requirements/lock.sh
+lock: .venv/.installed  ## re-resolve every lock file from pyproject.toml (uv, with hashes): a deliberate upgrade
+	bash requirements/lock.sh
 
 stack-test: .venv/.installed  ## the compose stack end to end (needs a Docker engine and the CPU image)
 	CFNET_STACK_TEST=1 OMP_WAIT_POLICY=PASSIVE $(PY) -m pytest -q -s -p no:cacheprovider tests/stack

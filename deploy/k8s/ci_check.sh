@@ -5,13 +5,11 @@
 #      built-in kinds with kubernetes-validate for Kubernetes 1.29 and the newest it knows, the
 #      custom resources with the vendored schemas of deploy/k8s/schemas;
 #   3. the custom resources again, with the validators @kubernetes-models generates from the
-#      upstream Go types (npm, installed once into .tools/ like buf).
-# Offline once kubernetes-validate (the deploy extra) and the two npm packages are installed.
+#      upstream Go types (npm: tools/package.json pins them and buf; `npm ci --prefix tools`).
+# Offline once the dev lock (kubernetes-validate is in the deploy extra) and tools/ are installed.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 PY="${PY:-.venv/bin/python}"
-PROMETHEUS_OPERATOR_MODELS=6.0.0
-KEDA_MODELS=2.0.0
 
 step() { echo "== deploy: k8s: $*"; }
 
@@ -20,8 +18,8 @@ command -v kubectl >/dev/null || {
     exit 1
 }
 "$PY" -c "import kubernetes_validate" 2>/dev/null || {
-    step "pip install kubernetes-validate"
-    "$PY" -m pip install -q kubernetes-validate
+    echo "kubernetes-validate is missing from $PY's environment: make install (requirements/dev.lock)" >&2
+    exit 1
 }
 tmp="$(mktemp -d)"
 trap 'rm -rf "$tmp"' EXIT
@@ -32,14 +30,11 @@ step "base/prometheusrule.yaml matches deploy/prometheus/rules"
 step "kubectl kustomize + kubernetes-validate (strict) + vendored CRD schemas, every overlay ($(kubectl version --client 2>/dev/null | tr '\n' ' '))"
 "$PY" deploy/k8s/manifests.py validate --crs-json "$tmp/crs.json"
 
-modules=.tools/node_modules
+modules=tools/node_modules
 if [ ! -f "$modules/@kubernetes-models/prometheus-operator/package.json" ] \
-    || [ ! -f "$modules/@kubernetes-models/keda/package.json" ] \
-    || ! grep -q "\"version\": \"$PROMETHEUS_OPERATOR_MODELS\"" "$modules/@kubernetes-models/prometheus-operator/package.json" \
-    || ! grep -q "\"version\": \"$KEDA_MODELS\"" "$modules/@kubernetes-models/keda/package.json"; then
-    step "npm install @kubernetes-models/prometheus-operator@$PROMETHEUS_OPERATOR_MODELS @kubernetes-models/keda@$KEDA_MODELS"
-    npm install --silent --no-audit --no-fund --prefix .tools \
-        "@kubernetes-models/prometheus-operator@$PROMETHEUS_OPERATOR_MODELS" "@kubernetes-models/keda@$KEDA_MODELS"
+    || [ ! -f "$modules/@kubernetes-models/keda/package.json" ]; then
+    step "npm ci --prefix tools (tools/package-lock.json)"
+    npm ci --prefix tools --silent --no-audit --no-fund
 fi
 step "custom resources against the upstream-generated validators"
 node deploy/k8s/check_crds.mjs "$modules" "$tmp/crs.json"

@@ -80,3 +80,25 @@ def start_on_free_ports(
         if "address already in use" not in log.lower():
             raise AssertionError(f"{what} exited on ports {ports}:\n{log}")
     raise AssertionError(f"{what}: its ports were taken {attempts} times in a row")
+
+
+#: What the edge's nginx configuration needs of an nginx build (`nginx -V`): TLS, HTTP/2 (gRPC
+#: rides on it), grpc_pass, stub_status for the readiness watcher. Checked instead of a version.
+NGINX_NEEDS = {
+    "TLS (--with-http_ssl_module)": "--with-http_ssl_module",
+    "HTTP/2 (--with-http_v2_module)": "--with-http_v2_module",
+    "stub_status (--with-http_stub_status_module)": "--with-http_stub_status_module",
+}
+
+
+def nginx_missing_capabilities(nginx: str) -> list[str]:
+    """The modules of :data:`NGINX_NEEDS` this nginx was built without, plus grpc if it was
+    configured out; [] for Debian's nginx. (keepalive_time and the other directives the template
+    uses are checked by `nginx -t` on the rendered configuration.)"""
+    import subprocess
+
+    built = subprocess.run([nginx, "-V"], capture_output=True, text=True, check=True).stderr
+    missing = [what for what, flag in NGINX_NEEDS.items() if flag not in built]
+    if "--without-http_grpc_module" in built:
+        missing.append("grpc_pass (built --without-http_grpc_module)")
+    return missing

@@ -201,7 +201,11 @@ def test_render_template_repeats_lines_per_address_and_refuses_gaps() -> None:
 
 @pytest.mark.skipif(not _tool("nginx") and not Path("/usr/sbin/nginx").exists(), reason="nginx not installed")
 def test_nginx_accepts_the_rendered_template(tmp_path: Path) -> None:
+    from tests.deploy.support import nginx_missing_capabilities
+
     nginx = _tool("nginx") or "/usr/sbin/nginx"
+    # what the edge needs of the build (not a version): a clear failure instead of nginx -t's
+    assert nginx_missing_capabilities(nginx) == [], f"{nginx} lacks modules the edge needs"
     certs = tmp_path / "certs"
     subprocess.run(
         ["bash", str(DEPLOY / "certs" / "make-dev-certs.sh"), "-o", str(certs)], check=True, capture_output=True
@@ -354,21 +358,6 @@ def test_dockerfile_passes_hadolint(tmp_path: Path) -> None:
     assert subprocess.run([hadolint, "--failure-threshold", "error", str(bad)], capture_output=True).returncode != 0
 
 
-def _locked_requirements() -> set[str]:
-    """Normalised names of the project's dependencies and its image extras (docker/requirements/lock.sh)."""
-    import tomllib
-
-    project = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
-    script = (REPO / "docker" / "requirements" / "lock.sh").read_text()
-    extras = re.search(r"LOCK_EXTRAS:-([a-z0-9_ -]+)\}", script)
-    assert extras, "lock.sh names its extras"
-    wanted = list(project["dependencies"])
-    for extra in extras.group(1).split():
-        wanted += project["optional-dependencies"][extra]
-    names = {re.split(r"[\s<>=!~;\[]", req, maxsplit=1)[0] for req in wanted}
-    return {re.sub(r"[-_.]+", "-", n).lower() for n in names if not n.startswith("cfnet-service")}
-
-
 def test_dockerfile_shape() -> None:
     text = (REPO / "docker" / "Dockerfile").read_text()
     stages = re.findall(r"^FROM (\S+)(?: AS (\w+))?", text, re.M)
@@ -382,16 +371,16 @@ def test_dockerfile_shape() -> None:
     # ships 3.12-only files that fail it on Python 3.10/3.11)
     assert 'pip install --require-hashes -r "${LOCK}"' in text
     assert not re.search(r"compileall[^\n]*/opt/venv", text)
+    from tests.deploy.test_lock import check_lock
+
     for variant in ("cpu", "gpu"):
-        lock = (REPO / "docker" / "requirements" / f"{variant}.lock").read_text()
-        pins = dict(re.findall(r"^([a-z0-9._-]+)==(\S+) \\$", lock, re.M))
-        assert pins["torch"] == ("2.13.0+cpu" if variant == "cpu" else "2.13.0"), variant
-        # the lock covers what pyproject.toml asks for (regenerate: make lock)
-        assert _locked_requirements() <= set(pins), f"{variant}.lock is stale: run make lock"
-        assert all(
-            re.search(rf"^{re.escape(n)}=={re.escape(v)} \\\n    --hash=sha256:[0-9a-f]{{64}}", lock, re.M)
-            for n, v in pins.items()
-        ), variant
+        lock = REPO / "docker" / "requirements" / f"{variant}.lock"
+        pins, _, _ = check_lock.parse_lock(lock)
+        assert str(pins["torch"]) == ("2.13.0+cpu" if variant == "cpu" else "2.13.0"), variant
+        # the lock is what pyproject.toml's [service] asks for, every entry pinned and hashed
+        # (requirements/check_lock.py; regenerate: make lock)
+        (spec,) = (v for v in check_lock.VARIANTS if v.lock == f"docker/requirements/{variant}.lock")
+        assert spec.extras == ("service",) and check_lock.check_variant(spec) == [], variant
     assert "nvidia" not in (REPO / "docker" / "requirements" / "cpu.lock").read_text()
     assert (
         re.search(r"^USER 10001", text, re.M)
