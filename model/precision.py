@@ -1,8 +1,17 @@
-"""What the CPU can do natively in reduced precision (shared by training and inference).
+"""What the CPU can do in reduced precision (shared by training and inference).
 
-bf16 on a CPU is only worth it where the hardware multiplies bf16 itself: AMX tiles (Intel Sapphire
-Rapids and later) or AVX-512-BF16 dot products (Cooper Lake, AMD Zen 4 and later). Elsewhere oneDNN
-and ATen emulate it with fp32 arithmetic plus conversions, which is slower than plain fp32.
+Three tiers of bf16 on a CPU, as oneDNN (PyTorch's CPU convolutions) sees them:
+
+* **native**: the hardware multiplies bf16 itself: AMX tiles (Intel Sapphire Rapids and later) or
+  AVX-512-BF16 dot products (Cooper Lake, AMD Zen 4 and later). The only tier worth running.
+* **emulated**: oneDNN has bf16 kernels but computes them with fp32 arithmetic plus conversions
+  (AVX-512 with BW, VL and DQ; or AVX2 with AVX-NE-CONVERT): slower than plain fp32.
+* **none**: an AVX2-only CPU (e.g. AMD EPYC before Zen 4): oneDNN has no bf16 convolution at all
+  and refuses one ("mkldnn_convolution: bf16 path needs the cpu support avx_ne_convert or
+  avx512bw, avx512vl and avx512dq").
+
+``ONEDNN_MAX_CPU_ISA`` (oneDNN's own cap, read when the library starts) lowers the tier: on an AMX
+machine ``ONEDNN_MAX_CPU_ISA=AVX2`` gives the third.
 """
 
 from __future__ import annotations
@@ -11,10 +20,28 @@ import os
 
 import torch
 
-__all__ = ["cpu_bf16_native", "cpu_isa_summary"]
+__all__ = ["cpu_bf16_kernels", "cpu_bf16_native", "cpu_isa_summary"]
 
 # oneDNN's ONEDNN_MAX_CPU_ISA values below which it has no bf16 instructions to use
 _ONEDNN_ISAS_WITHOUT_BF16 = {"SSE41", "AVX", "AVX2", "AVX2_VNNI", "AVX2_VNNI_2", "AVX512_CORE", "AVX512_CORE_VNNI"}
+# ... and below which it has no bf16 convolution kernels at all, not even emulated ones
+_ONEDNN_ISAS_WITHOUT_BF16_KERNELS = {"SSE41", "AVX", "AVX2", "AVX2_VNNI"}
+
+
+def _onednn_cap() -> str:
+    return os.environ.get("ONEDNN_MAX_CPU_ISA", os.environ.get("DNNL_MAX_CPU_ISA", "")).strip().upper()
+
+
+def _cpu_flags() -> set[str]:
+    """The kernel's CPU flags (Linux); empty elsewhere, where only PyTorch's own detection counts."""
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
 
 
 def cpu_bf16_native() -> bool:
@@ -23,13 +50,29 @@ def cpu_bf16_native() -> bool:
     The hardware as PyTorch detects it, unless ``ONEDNN_MAX_CPU_ISA`` (oneDNN's own cap, read when
     the library starts) holds oneDNN below AVX512_CORE_BF16: then its bf16 convolutions are emulated.
     """
-    cap = os.environ.get("ONEDNN_MAX_CPU_ISA", os.environ.get("DNNL_MAX_CPU_ISA", "")).strip().upper()
-    if cap in _ONEDNN_ISAS_WITHOUT_BF16:
+    if _onednn_cap() in _ONEDNN_ISAS_WITHOUT_BF16:
         return False
     cpu = torch.cpu
     amx = bool(getattr(cpu, "_is_amx_tile_supported", lambda: False)())
     avx512_bf16 = bool(getattr(cpu, "_is_avx512_bf16_supported", lambda: False)())
     return amx or avx512_bf16
+
+
+def cpu_bf16_kernels() -> bool:
+    """True when oneDNN can run a bf16 convolution on this CPU at all, natively or emulated.
+
+    False on AVX2-only CPUs (and under ``ONEDNN_MAX_CPU_ISA=AVX2``), where a bf16 convolution
+    raises: PyTorch's AVX-512 test is oneDNN's (BW, VL and DQ), AVX-NE-CONVERT comes from the
+    kernel's flags.
+    """
+    cap = _onednn_cap()
+    if cap in _ONEDNN_ISAS_WITHOUT_BF16_KERNELS:
+        return False
+    ne_convert = "avx_ne_convert" in _cpu_flags()
+    if cap == "AVX2_VNNI_2":
+        return ne_convert
+    avx512 = bool(getattr(torch.cpu, "_is_avx512_supported", lambda: False)())
+    return avx512 or ne_convert or cpu_bf16_native()
 
 
 def cpu_isa_summary() -> str:

@@ -113,9 +113,15 @@ needs_native_bf16 = pytest.mark.skipif(
     not __import__("model.precision", fromlist=["x"]).cpu_bf16_native(),
     reason="this CPU has no AMX / AVX-512-BF16 (the bf16 fast path would be emulated)",
 )
+needs_bf16_kernels = pytest.mark.skipif(
+    not __import__("model.precision", fromlist=["x"]).cpu_bf16_kernels(),
+    reason="oneDNN has no bf16 convolution on this CPU (AVX2 only, or ONEDNN_MAX_CPU_ISA below AVX-512): "
+    "the fast path's bf16 forward cannot run; its layout and the start-up refusal are tested instead",
+)
 
 
 def test_bf16_fast_path_layout_and_precision_policy() -> None:
+    """What optimize_for_inference builds for bf16, on every CPU (no forward pass)."""
     torch.manual_seed(0)
     net = CFNet(CFNetConfig(max_disparity=64, activation="relu")).eval()
     fast = optimize_for_inference(net, torch.bfloat16)
@@ -135,13 +141,39 @@ def test_bf16_fast_path_layout_and_precision_policy() -> None:
             assert not any(
                 isinstance(b, nn.ReLU) and _last_conv(a) is not None for a, b in itertools.pairwise(kids)
             )
+    with pytest.raises(ValueError, match="float32 or bfloat16"):
+        optimize_for_inference(net, torch.float16)
+
+
+@needs_bf16_kernels
+def test_bf16_fast_path_returns_fp32_maps() -> None:
+    torch.manual_seed(0)
+    fast = optimize_for_inference(CFNet(CFNetConfig(max_disparity=64, activation="relu")).eval(), torch.bfloat16)
     x = torch.randn(1, 3, 64, 128)
     with torch.inference_mode():
         out = fast.infer(x, x.roll(-3, -1))
     # the maps that leave the network are fp32 (soft-argmin, variance and upsampling ran in fp32)
     assert all(t.dtype == torch.float32 for t in (out.disparity, out.uncertainty, out.disparity_s4))
-    with pytest.raises(ValueError, match="float32 or bfloat16"):
-        optimize_for_inference(net, torch.float16)
+    assert all(bool(torch.isfinite(t).all()) for t in (out.disparity, out.uncertainty))
+
+
+def test_bf16_tiers_follow_onednn_cap(monkeypatch: pytest.MonkeyPatch) -> None:
+    """ONEDNN_MAX_CPU_ISA=AVX2 (what an AMX machine runs to take the AVX2 kernels) means no bf16
+    at all: not native, no kernels; a forced bf16 is refused at start-up with the reason, and
+    fp32 runs when it is only asked for. Holds on every CPU."""
+    from model.precision import cpu_bf16_kernels, cpu_bf16_native
+    from model.predictor import resolve_precision
+
+    monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "AVX2")
+    assert not cpu_bf16_native() and not cpu_bf16_kernels()
+    with pytest.raises(ValueError, match="no bf16 convolution on this CPU"):
+        resolve_precision("bf16", "cpu", force=True)
+    precision, note = resolve_precision("bf16", "cpu")
+    assert precision == "fp32" and note is not None and "fp32 runs" in note
+    assert resolve_precision("auto", "cpu")[0] == "fp32"
+    # native implies kernels, whatever the CPU
+    monkeypatch.delenv("ONEDNN_MAX_CPU_ISA")
+    assert cpu_bf16_kernels() or not cpu_bf16_native()
 
 
 def test_channels_last_cascade_volume_equals_the_reference() -> None:
@@ -200,8 +232,17 @@ def test_bf16_falls_back_to_fp32_without_native_support(monkeypatch: pytest.Monk
     precision, note = resolve_precision("bf16", "cpu")
     assert precision == "fp32" and note is not None and "slower than fp32" in note
     assert resolve_precision("auto", "cpu")[0] == "fp32"
-    forced, why = resolve_precision("bf16", "cpu", force=True)
-    assert forced == "bf16" and why is not None and "emulated" in why
+    # forced: oneDNN capped just below native bf16 still has emulated bf16 kernels where the CPU
+    # has AVX-512 (or AVX-NE-CONVERT), and none on an AVX2-only CPU, where it is refused up front
+    monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "AVX512_CORE_VNNI")
+    monkeypatch.setattr("model.precision._cpu_flags", lambda: set())  # no AVX-NE-CONVERT: AVX-512 decides
+    if torch.cpu._is_avx512_supported():
+        forced, why = resolve_precision("bf16", "cpu", force=True)
+        assert forced == "bf16" and why is not None and "emulated" in why
+    else:
+        with pytest.raises(ValueError, match="no bf16 convolution on this CPU"):
+            resolve_precision("bf16", "cpu", force=True)
+    monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "AVX2")
     p = Predictor(PredictorConfig(max_disparity=64, precision="bf16", allow_random_weights=True, num_threads=1))
     assert p.precision == "fp32" and p.precision_note
     assert all(m.weight.dtype == torch.float32 for m in p.model.modules() if isinstance(m, FusedConv))
