@@ -377,13 +377,42 @@ def test_services_http_clusterip_and_headless_grpc(overlay: str) -> None:
 
 
 def test_the_client_accepts_the_documented_target() -> None:
-    """The target in docs/k8s.md is one the robot client takes (a channel is lazy: nothing connects)."""
-    from service.client.grpc_client import StereoClient
+    """The robots' target in docs/k8s.md is the headless Service's DNS name, and a client built as the
+    docs build it reaches a server through gRPC's DNS resolver with round robin (no cluster here:
+    127.0.0.1 stands in for the pod addresses the name resolves to; the channel really connects)."""
+    from concurrent import futures
 
-    client = StereoClient(
-        "dns:///cfnet-grpc.cfnet.svc.cluster.local:50051", plaintext=True, load_balancing="round_robin"
-    )
-    client.close()
+    import grpc
+    from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+
+    from service.client.grpc_client import StereoClient, service_config
+
+    docs = (REPO / "docs" / "k8s.md").read_text()
+    objects = rendered("gpu")
+    port = {p["name"]: p["containerPort"] for p in container(objects)["ports"]}["grpc"]
+    namespace = one(objects, "Deployment")["metadata"]["namespace"]
+    documented = set(re.findall(r"dns:///[A-Za-z0-9.-]+:\d+", docs))
+    assert documented == {f"dns:///cfnet-grpc.{namespace}.svc.cluster.local:{port}"}, documented
+    assert 'load_balancing="round_robin"' in docs
+    assert service_config(load_balancing="round_robin")["loadBalancingConfig"] == [{"round_robin": {}}]
+
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=1))
+    health_pb2_grpc.add_HealthServicer_to_server(health.HealthServicer(), server)
+    local_port = server.add_insecure_port("127.0.0.1:0")
+    server.start()
+    try:
+        (target,) = documented
+        local = re.sub(r"^dns:///[^:]+:\d+$", f"dns:///127.0.0.1:{local_port}", target)
+        client = StereoClient(local, plaintext=True, load_balancing="round_robin")
+        try:
+            reply = health_pb2_grpc.HealthStub(client.channel).Check(
+                health_pb2.HealthCheckRequest(service=""), timeout=60, wait_for_ready=True
+            )
+            assert reply.status == health_pb2.HealthCheckResponse.SERVING
+        finally:
+            client.close()
+    finally:
+        server.stop(grace=None)
 
 
 # ----------------------------------------------------------------------------- monitoring, autoscaling

@@ -11,7 +11,6 @@ one instance stopping. Every process is stopped by its PID in the fixtures' tear
 from __future__ import annotations
 
 import contextlib
-import importlib.util
 import json
 import os
 import shutil
@@ -29,14 +28,13 @@ import httpx
 import numpy as np
 import pytest
 
-from tests.deploy.support import load_render, start_on_free_ports
+from tests.deploy.support import load_render, nginx_missing_capabilities, start_on_free_ports
 from tests.service.helpers import REPO, ServiceProcess, load_npz, metric, pair_files, random_pair
 
 NGINX = shutil.which("nginx") or ("/usr/sbin/nginx" if os.access("/usr/sbin/nginx", os.X_OK) else None)
 PROMETHEUS = shutil.which("prometheus")
 PROMTOOL = shutil.which("promtool")
 OPENSSL = shutil.which("openssl")
-HAS_GRPC = importlib.util.find_spec("service.grpc_server") is not None
 
 pytestmark = [
     pytest.mark.slow,
@@ -45,7 +43,6 @@ pytestmark = [
         reason="needs Debian's nginx and prometheus (promtool) and openssl: deploy/ci_checks.sh installs them",
     ),
 ]
-needs_grpc = pytest.mark.skipif(not HAS_GRPC, reason="the gRPC front-end (service/grpc_server.py) is not there yet")
 
 HEIGHT, WIDTH = 64, 128
 DISPARITY = "POST /disparity"
@@ -170,6 +167,9 @@ def _make_certs(out: Path) -> None:
 
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
+    assert NGINX is not None  # the module is skipped without it
+    missing = nginx_missing_capabilities(NGINX)
+    assert not missing, f"{NGINX} lacks what the edge needs: {missing}"
     root = tmp_path_factory.mktemp("loopback")
     certs = root / "certs"
     _make_certs(certs)
@@ -326,7 +326,6 @@ def _maps(result: Any) -> dict[str, np.ndarray]:
     }
 
 
-@needs_grpc
 def test_grpc_through_nginx_unary_and_streaming(
     stack: Stack, pair: tuple[np.ndarray, np.ndarray], reference: dict[str, np.ndarray]
 ) -> None:
@@ -403,8 +402,6 @@ def test_mutual_tls_admits_the_robot_and_refuses_the_rest(
             status = None
         assert status != 200
 
-    if not HAS_GRPC:
-        return
     import grpc
 
     from service.pb.cfnet.v1 import stereo_depth_pb2_grpc as pb_grpc
@@ -489,8 +486,6 @@ def test_errors_nginx_makes_itself_are_json_or_grpc_shaped(stack: Stack) -> None
     if status:
         assert (status, json_error(status, headers, body)) == (403, "client_certificate_invalid")
 
-    if not HAS_GRPC:
-        return
     import grpc
 
     # a gRPC call to a service the edge does not route: nginx's 405, answered UNIMPLEMENTED
@@ -572,16 +567,15 @@ def test_requests_keep_succeeding_when_an_instance_stops(
             assert response.status_code == 200, f"request {i} after the stop: {response.text}\n{stack.nginx_log()}"
             _assert_same_maps(load_npz(response.content), reference, int(response.headers["X-CFNet-Batch-Size"]))
     assert _disparity_count(survivor, "http", DISPARITY, "200") - before == 4
-    if HAS_GRPC:
-        from service.pb.cfnet.v1 import stereo_depth_pb2_grpc as pb_grpc
-        from service.stubs import pb
+    from service.pb.cfnet.v1 import stereo_depth_pb2_grpc as pb_grpc
+    from service.stubs import pb
 
-        with stack.grpc_channel() as channel:
-            stub = pb_grpc.StereoDepthServiceStub(channel)
-            for i in range(3):
-                reply = stub.Predict(pb.PredictRequest(frame=_frame(pb, pair, f"f{i}")), timeout=120)
-                assert reply.result.status == pb.FRAME_STATUS_OK
-                _assert_same_maps(_maps(reply.result), reference, reply.result.metadata.batch_size)
+    with stack.grpc_channel() as channel:
+        stub = pb_grpc.StereoDepthServiceStub(channel)
+        for i in range(3):
+            reply = stub.Predict(pb.PredictRequest(frame=_frame(pb, pair, f"f{i}")), timeout=120)
+            assert reply.result.status == pb.FRAME_STATUS_OK
+            _assert_same_maps(_maps(reply.result), reference, reply.result.metadata.batch_size)
     assert stack.nginx.alive(), stack.nginx_log()
     with contextlib.suppress(FileNotFoundError):
         assert "[emerg]" not in (stack.nginx_dir / "error.log").read_text()

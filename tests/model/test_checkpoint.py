@@ -83,6 +83,8 @@ class _Evil:
         return (print, ("pwned",))
 
 
+# the hostile file is a plain pickle (protocol 4), which torch.load notes before refusing it
+@pytest.mark.filterwarnings("ignore:Detected pickle protocol 4:UserWarning")
 def test_unrestricted_pickle_is_refused(tmp_path: Path) -> None:
     path = tmp_path / "evil.pt"
     with open(path, "wb") as f:

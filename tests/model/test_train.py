@@ -59,10 +59,39 @@ def test_load_config_with_overrides(tmp_path: Path) -> None:
         load_config(p, ["epochs=3"])
 
 
+def _dataset_types(spec: dict[str, object]) -> list[str]:
+    if spec["type"] == "concat":
+        parts = spec["parts"]
+        assert isinstance(parts, list)
+        return [t for part in parts for t in _dataset_types(part)]
+    return [str(spec["type"])]
+
+
 def test_repo_recipes_parse() -> None:
-    for path in sorted(Path("configs").glob("*.yaml")):
+    """Every recipe in configs/ is one a run can start from: its own run folder (named after the
+    file, so two recipes never share runs/<name>), a search range the network takes, a schedule that
+    parses, an augmentation that builds, known dataset types, and synthetic data that renders."""
+    import yaml
+
+    from model.data.datasets import _BUILDERS, build_dataset
+
+    paths = sorted(Path("configs").glob("*.yaml"))
+    assert len(paths) >= 6, paths
+    for path in paths:
         cfg = load_config(path)
-        assert cfg.name, path
+        assert cfg.name == yaml.safe_load(path.read_text())["name"] == path.stem, path
+        assert cfg.max_disparity % 32 == 0 and cfg.max_disparity >= 32, path
+        schedule = StepSchedule.parse(cfg.lr, cfg.lr_schedule)
+        assert 0 < schedule.lr(1e9) <= schedule.lr(0) == cfg.lr, path
+        cfg.augment_config()
+        for spec in (cfg.train, cfg.val, cfg.monitor):
+            if spec is None:
+                continue
+            assert set(_dataset_types(spec)) <= {"synthetic", *_BUILDERS}, (path, spec)
+            if spec["type"] == "synthetic":
+                gt = build_dataset({**spec, "length": 1})[0].disparity
+                assert gt is not None and gt.shape == (spec.get("height", 128), spec.get("width", 256)), path
+                assert float(gt.min()) > 0 and float(gt.max()) < cfg.max_disparity, path
 
 
 @pytest.mark.slow
