@@ -4,7 +4,8 @@ grpcio-tools, imports the gRPC stubs its build step generated, and its ``python 
 service.client`` gets the same maps from the real server (random weights, 64×128) over gRPC
 (unary and streaming) and HTTP. Prints the venv's size (README, "Robot client").
 
-Needs the package index pip is configured with (as ``make install`` does)."""
+Needs the package index pip is configured with (as ``make install`` does); every version is
+requirements/dev.lock's."""
 
 from __future__ import annotations
 
@@ -53,6 +54,17 @@ def client_venv(tmp_path_factory: pytest.TempPathFactory) -> Path:
     venv = root / "venv"
     subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, capture_output=True, timeout=300)
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PIP_REQUIRE_VIRTUALENV")}
+    # the versions come from the lock, for the client's dependencies and the wheel's build step
+    # alike (PIP_CONSTRAINT reaches pip's isolated build environment; a wheel built from source
+    # cannot be hash-checked, so this is a constraint, not --require-hashes)
+    constraints = root / "constraints.txt"
+    constraints.write_text(
+        subprocess.run(
+            [sys.executable, str(REPO / "requirements" / "check_lock.py"), "constraints", "requirements/dev.lock"],
+            cwd=REPO, capture_output=True, text=True, check=True,
+        ).stdout
+    )  # fmt: skip
+    env["PIP_CONSTRAINT"] = str(constraints)
     done = subprocess.run(
         [str(venv / "bin" / "python"), "-m", "pip", "install", "--quiet", f"{source}[client]"],
         cwd=root, env=env, capture_output=True, text=True, timeout=1500,
