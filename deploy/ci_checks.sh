@@ -17,6 +17,10 @@ step() { echo "== deploy: $*"; }
 apt_needed=()
 command -v nginx >/dev/null || [ -x /usr/sbin/nginx ] || apt_needed+=(nginx)
 command -v promtool >/dev/null && command -v prometheus >/dev/null || apt_needed+=(prometheus)
+# photographs for the synthetic scenes' textures (model/data/photos.py, docs/textures.md): data only
+for wallpapers in lomiri-wallpapers-16.04 mate-backgrounds plasma-workspace-wallpapers; do
+    dpkg-query -W -f='${Status}' "$wallpapers" 2>/dev/null | grep -q "ok installed" || apt_needed+=("$wallpapers")
+done
 if [ "${#apt_needed[@]}" -gt 0 ]; then
     step "apt-get install ${apt_needed[*]}"
     [ "$(id -u)" -eq 0 ] || { echo "need root to install ${apt_needed[*]}" >&2; exit 1; }

@@ -1,4 +1,12 @@
-"""Fixtures shared by tests/model and tests/service: ONNX exports, made once per test session.
+"""Shared by every test package: the ``system`` marker, and ONNX exports made once per session.
+
+``@pytest.mark.system(available, reason)`` (or :func:`require_system` inside a test) marks a test
+that needs something of the machine's rather than of the lock (Debian's nginx, prometheus or
+wallpaper packages, openssl, kubectl): it skips, with the reason, where that is missing, except
+under ``CFNET_REQUIRE_SYSTEM=1``, which ``.ci/run`` sets after installing them: there a missing
+tool fails the test, so CI never passes by skipping what it was meant to run.
+
+ONNX exports:
 
 An export takes about a minute on 2 cores, so each kind is exported at most once per session, on
 first use, into a session temp dir:
@@ -18,6 +26,30 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
+#: .ci/run's promise that the machine's tools are installed (see the module docstring)
+REQUIRE_SYSTEM = os.environ.get("CFNET_REQUIRE_SYSTEM", "") == "1"
+
+
+def require_system(available: bool, reason: str) -> None:
+    """Skip the running test for ``reason`` when ``available`` is false; fail instead in CI."""
+    if available:
+        return
+    if REQUIRE_SYSTEM:
+        pytest.fail(f"CFNET_REQUIRE_SYSTEM=1 (CI), yet: {reason}", pytrace=False)
+    pytest.skip(reason)
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    config.addinivalue_line(
+        "markers", "system(available, reason): needs a tool of the machine's; skipped without it, failed in CI"
+    )
+
+
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    for mark in item.iter_markers(name="system"):
+        available = mark.kwargs.get("available", mark.args[0] if mark.args else False)
+        reason = mark.kwargs.get("reason", mark.args[1] if len(mark.args) > 1 else "a system tool is missing")
+        require_system(bool(available), str(reason))
 SHARED = Path(os.environ.get("CFNET_SHARED", REPO.parent / "shared")) / "cfnet"
 SHIPPED = REPO / "weights" / "cfnet_synthetic.fp16.pt"
 

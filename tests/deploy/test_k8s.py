@@ -46,7 +46,9 @@ def _load_manifests() -> ModuleType:
 
 manifests = _load_manifests()
 OVERLAYS = ["gpu", "cpu", "keda"]
-needs_kubectl = pytest.mark.skipif(shutil.which("kubectl") is None, reason="kubectl (with kustomize) is not installed")
+needs_kubectl = pytest.mark.system(
+    shutil.which("kubectl") is not None, reason="kubectl (with kustomize) is not installed"
+)
 pytestmark = needs_kubectl
 
 _RENDERED: dict[str, list[dict[str, Any]]] = {}

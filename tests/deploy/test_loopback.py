@@ -38,8 +38,8 @@ OPENSSL = shutil.which("openssl")
 
 pytestmark = [
     pytest.mark.slow,
-    pytest.mark.skipif(
-        not (NGINX and PROMETHEUS and PROMTOOL and OPENSSL),
+    pytest.mark.system(
+        bool(NGINX and PROMETHEUS and PROMTOOL and OPENSSL),
         reason="needs Debian's nginx and prometheus (promtool) and openssl: deploy/ci_checks.sh installs them",
     ),
 ]

@@ -40,8 +40,8 @@ from tests.service.test_grpc_behaviour import fake_server, pair
 
 pytestmark = [
     pytest.mark.slow,
-    pytest.mark.skipif(
-        not (NGINX and OPENSSL), reason="needs Debian's nginx and openssl (deploy/ci_checks.sh installs nginx)"
+    pytest.mark.system(
+        bool(NGINX and OPENSSL), reason="needs Debian's nginx and openssl (deploy/ci_checks.sh installs nginx)"
     ),
 ]
 

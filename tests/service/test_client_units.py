@@ -16,16 +16,16 @@ import pytest
 from service.client import HttpStereoClient, StereoClient, TlsConfig, TlsConfigError
 from service.client.grpc_client import channel_options, service_config, target_host
 from service.client.tls import cause_of, certificate_validity
+from tests.conftest import require_system
 from tests.service.client_support import OPENSSL, FleetCerts, make_fleet_certs
 from tests.service.helpers import REPO
 
-needs_openssl = pytest.mark.skipif(OPENSSL is None, reason="needs openssl")
+needs_openssl = pytest.mark.system(OPENSSL is not None, reason="needs openssl")
 
 
 @pytest.fixture(scope="module")
 def certs(tmp_path_factory: pytest.TempPathFactory) -> FleetCerts:
-    if OPENSSL is None:
-        pytest.skip("needs openssl")
+    require_system(OPENSSL is not None, "needs openssl")
     return make_fleet_certs(tmp_path_factory.mktemp("pki"))
 
 
