@@ -44,8 +44,10 @@ from model.data.datasets import StereoDataset, build_dataset
 from model.metrics import (
     DEFAULT_FRACTIONS,
     ErrorCounts,
+    FractionCounts,
     SparsificationCurve,
     error_counts,
+    fraction_counts,
     mean_of_images,
     sparsification,
     valid_pixels,
@@ -183,6 +185,8 @@ class MethodResult:
     seconds_per_pair: float
     sparsification: SparsificationCurve | None = None
     notes: dict[str, Any] = field(default_factory=dict)
+    #: FractionCounts.metrics() of the predictions over valid pixels: frac(d) histograms, locking share
+    pixel_locking: dict[str, Any] = field(default_factory=dict)
 
 
 def _safe_name(name: str) -> str:
@@ -211,6 +215,7 @@ def evaluate(
     results = []
     for mname, fn in methods.items():
         total = ErrorCounts()
+        locking = FractionCounts.empty()  # pixel locking: frac(predicted d) over valid pixels, pooled
         per_image: list[dict[str, Any]] = []
         errs: list[np.ndarray] = []
         uncs: list[np.ndarray] = []
@@ -227,6 +232,7 @@ def evaluate(
             total = total + counts
             per_image.append({"method": mname, "pair": s.name, "pixels": counts.n, **counts.metrics()})
             valid = valid_pixels(s.disparity)
+            locking = locking + fraction_counts(disp, valid)
             if unc is not None:
                 errs.append(np.abs(disp[valid] - s.disparity[valid]))
                 uncs.append(unc[valid])
@@ -249,6 +255,7 @@ def evaluate(
                 per_image=per_image,
                 seconds_per_pair=seconds / max(len(per_image), 1),
                 sparsification=curve,
+                pixel_locking=locking.metrics(),
             )
         )
     return results
@@ -311,6 +318,7 @@ def _write_outputs(results: Sequence[MethodResult], out_dir: Path, meta: dict[st
                 "mean_of_images": r.mean_of_images,
                 "seconds_per_pair": r.seconds_per_pair,
                 "sparsification": asdict(r.sparsification) if r.sparsification else None,
+                "pixel_locking": r.pixel_locking,
                 **r.notes,
             }
             for r in results

@@ -8,6 +8,10 @@ an optional extra mask). Metrics:
 * ``d1``: % of pixels with e > 3 px **and** e > 5 % of d (KITTI 2015's D1);
 * ``bad1``, ``bad2``, ``bad3``: % of pixels with e > 1, 2, 3 px (Middlebury/ETH3D "bad 1.0" ...).
 
+Pixel locking (:func:`fraction_counts`): the histogram of the fractional part of the *predicted*
+disparity. Ground truth of a real scene has uniform fractions; a network that snaps to integer
+disparities piles its fractions up near 0 and 1, which bad-1 punishes even when the integer is right.
+
 Aggregation over a dataset pools pixels (sums of counts over all images, then ratios), as the KITTI
 devkit does; the mean of per-image values is available too (:func:`mean_of_images`).
 """
@@ -21,15 +25,21 @@ import numpy as np
 
 __all__ = [
     "DEFAULT_FRACTIONS",
+    "UNIFORM_LOCKING",
     "ErrorCounts",
+    "FractionCounts",
     "SparsificationCurve",
     "error_counts",
+    "fraction_counts",
     "mean_of_images",
     "sparsification",
     "valid_pixels",
 ]
 
 DEFAULT_FRACTIONS: tuple[float, ...] = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5)
+
+#: share of pixels within 0.1 px of an integer when the fractional parts are uniform
+UNIFORM_LOCKING = 0.2
 
 
 def valid_pixels(gt: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
@@ -92,6 +102,102 @@ def error_counts(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = Non
         bad2=int((e > 2.0).sum()),
         bad3=int((e > 3.0).sum()),
         d1=int(((e > 3.0) & (e > 0.05 * d)).sum()),
+    )
+
+
+@dataclass
+class FractionCounts:
+    """Pooled histograms of the fractional part of disparity: the pixel-locking statistics.
+
+    ``full`` counts frac(d) in ``bins`` equal bins of [0, 1); ``half`` counts frac(d / 2), the
+    fraction in units of 2 px. CFNet's last stage works at 1/2 resolution on integer planes, i.e.
+    on *even* full-resolution disparities: a lock to those planes piles ``half`` up at 0 only, while
+    a lock to full-resolution integers (a rendering cue) piles it up at 0 and at 0.5 alike.
+
+    Attributes:
+        full, half: (bins,) int64 counts.
+        n: pixels counted (finite disparities inside the mask).
+        near_integer: pixels with frac(d) in [0, 0.1) or [0.9, 1): within 0.1 px of an integer.
+        near_even, near_odd: within 0.1 px of an even / an odd integer (d mod 2 near 0 / near 1).
+    """
+
+    full: np.ndarray
+    half: np.ndarray
+    n: int = 0
+    near_integer: int = 0
+    near_even: int = 0
+    near_odd: int = 0
+
+    @classmethod
+    def empty(cls, bins: int = 10) -> FractionCounts:
+        """No pixels yet: the start of a pooled sum."""
+        return cls(np.zeros(bins, np.int64), np.zeros(bins, np.int64))
+
+    def __add__(self, other: FractionCounts) -> FractionCounts:
+        if self.full.shape != other.full.shape:
+            raise ValueError(f"cannot pool {self.full.size}-bin and {other.full.size}-bin histograms")
+        return FractionCounts(
+            self.full + other.full,
+            self.half + other.half,
+            self.n + other.n,
+            self.near_integer + other.near_integer,
+            self.near_even + other.near_even,
+            self.near_odd + other.near_odd,
+        )
+
+    def metrics(self) -> dict[str, float | list[float]]:
+        """Shares (0-1): ``histogram`` and ``half_histogram`` (per bin), ``locking`` (within 0.1 px of
+        an integer; :data:`UNIFORM_LOCKING` = 0.2 for uniform fractions), ``near_even`` and
+        ``near_odd`` (0.1 each for uniform), and ``pixels``. NaN shares when there is no pixel.
+        """
+        if self.n == 0:
+            nan = float("nan")
+            bins = int(self.full.size)
+            return {
+                "histogram": [nan] * bins,
+                "half_histogram": [nan] * bins,
+                "locking": nan,
+                "near_even": nan,
+                "near_odd": nan,
+                "pixels": 0.0,
+            }
+        return {
+            "histogram": [float(c) / self.n for c in self.full],
+            "half_histogram": [float(c) / self.n for c in self.half],
+            "locking": self.near_integer / self.n,
+            "near_even": self.near_even / self.n,
+            "near_odd": self.near_odd / self.n,
+            "pixels": float(self.n),
+        }
+
+
+def fraction_counts(disparity: np.ndarray, mask: np.ndarray | None = None, bins: int = 10) -> FractionCounts:
+    """Histograms of frac(d) and frac(d / 2) over the masked, finite pixels of one disparity map.
+
+    Args:
+        disparity: (H, W) (or any shape) disparity, px: a prediction, or ground truth for reference.
+        mask: optional bool array of the same shape: the pixels to count (e.g. valid ground truth).
+        bins: number of equal bins over [0, 1).
+    """
+    d = np.asarray(disparity, dtype=np.float64)
+    keep = np.isfinite(d)
+    if mask is not None:
+        if mask.shape != d.shape:
+            raise ValueError(f"mask shape {mask.shape} != disparity shape {d.shape}")
+        keep &= mask.astype(bool)
+    d = d[keep]
+    frac = d - np.floor(d)  # in [0, 1), also for negative values
+    two = d - 2.0 * np.floor(d / 2.0)  # d mod 2, in [0, 2)
+    # min(): a value a rounding step below 1.0 must not land in a bin past the last
+    full = np.bincount(np.minimum((frac * bins).astype(np.int64), bins - 1), minlength=bins)
+    half = np.bincount(np.minimum((two * (bins / 2.0)).astype(np.int64), bins - 1), minlength=bins)
+    return FractionCounts(
+        full=full.astype(np.int64),
+        half=half.astype(np.int64),
+        n=int(d.size),
+        near_integer=int(((frac < 0.1) | (frac >= 0.9)).sum()),
+        near_even=int(((two < 0.1) | (two >= 1.9)).sum()),
+        near_odd=int(((two >= 0.9) & (two < 1.1)).sum()),
     )
 
 

@@ -26,16 +26,39 @@ occlusions are exact and the left view's disparity is exact at every pixel. Left
 surface point is hidden in the right view (or falls outside it) are flagged in ``occlusion``.
 Photometric differences between the views (gain, gamma, noise, a smooth illumination field, blur,
 JPEG compression, per camera) are applied last and can be switched off.
+
+Pixels (``render``). The default "point" renderer takes the left view straight from the texture at
+texel positions and the right view as bilinear samples at the warped, fractional positions. Bilinear
+sampling of white noise keeps 62 % of its variance at fraction 0.25 and 50 % at 0.5, so the right
+view's sharpness depends on the fractional part of the disparity: a cue no camera has, which a
+network can learn to lock onto integer disparities with. In "area" mode both views are images of
+one continuous scene, formed the same way:
+
+* each layer's texture is continued between texels along its rows by a band-limited kernel (a
+  Lanczos-windowed low-pass, cut-off 0.4 cycles per texel, 8 taps): a band-limited signal looks the
+  same, statistically, at every sub-texel offset, which no interpolating kernel (bilinear, cubic)
+  achieves on texel-scale detail;
+* each pixel integrates that scene over its width: ``supersample`` sub-samples spread evenly across
+  the pixel, each z-buffered on its own (occlusion edges become mixed pixels in both views, as in a
+  camera), averaged; and over its height with the same kernel along the image columns (rows are
+  common to both views, so nothing there depends on disparity; it keeps the views isotropic).
+
+The ground truth is still the left disparity at the pixel centre and the occlusion, layer and
+texture maps are those of the pixel centres, exactly as in "point" mode; the same generator state
+gives the same scene (geometry, textures, photometry) in both modes.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Literal, Protocol
 
 import numpy as np
 
 __all__ = ["SyntheticConfig", "SyntheticScene", "generate_scene"]
+
+Render = Literal["point", "area"]
+JpegMode = Literal["independent", "paired"]
 
 
 @dataclass(frozen=True)
@@ -59,6 +82,19 @@ class SyntheticConfig:
             independently for each view (0: none; only if photometric).
         blur_asym: relative difference of the two views' blur (σ_right = σ·U(1 - s, 1 + s)).
         jpeg_prob: probability, per view, of JPEG compression at quality 55-95 (only if photometric).
+        render: how pixels are formed (module docstring). "point" (default; rounds one and two): left
+            view = texels, right view = bilinear samples, so the right view's sharpness depends on
+            the disparity's fraction. "area": both views integrate one band-limited continuous scene
+            over each pixel's area, z-buffered per sub-sample; neither view's sharpness does.
+        supersample: sub-samples per pixel along x in "area" mode (ignored by "point"). 4 keeps a
+            right view whose surface is compressed up to 2x (|∂d/∂x| < 1/2) sampled finer than the
+            texels; see docs/training.md ("Sub-pixel rendering and pixel locking") for the cost.
+        jpeg_mode: "independent" (default): each view is compressed with probability ``jpeg_prob``
+            at its own quality, so 2·p·(1-p) of the pairs have one JPEG view and one clean one.
+            "paired": with probability ``jpeg_prob`` both views are compressed, at qualities within
+            ±5 of each other, as a robot that streams both cameras with one encoder setting sends them.
+        photo_sources: the texture bank's sources (:data:`model.data.photos.PHOTO_SOURCES`; default
+            scikit-image's 18 photographs, round two's bank; docs/textures.md).
     """
 
     height: int = 128
@@ -76,6 +112,10 @@ class SyntheticConfig:
     view_light: float = 0.0
     blur_asym: float = 0.0
     jpeg_prob: float = 0.0
+    render: Render = "point"
+    supersample: int = 4
+    jpeg_mode: JpegMode = "independent"
+    photo_sources: tuple[str, ...] = ("skimage",)
 
     def __post_init__(self) -> None:
         if self.height < 8 or self.width < 8:
@@ -91,6 +131,16 @@ class SyntheticConfig:
                 raise ValueError(f"{name} must be a probability in [0, 1], got {getattr(self, name)}")
         if not 0.0 <= self.view_light < 1.0 or not 0.0 <= self.blur_asym < 1.0:
             raise ValueError(f"view_light and blur_asym must lie in [0, 1), got {self.view_light}, {self.blur_asym}")
+        if self.render not in ("point", "area"):
+            raise ValueError(f"render must be 'point' or 'area', got {self.render!r}")
+        if not 1 <= self.supersample <= 64:
+            raise ValueError(f"supersample must be in [1, 64], got {self.supersample}")
+        if self.jpeg_mode not in ("independent", "paired"):
+            raise ValueError(f"jpeg_mode must be 'independent' or 'paired', got {self.jpeg_mode!r}")
+        from model.data.photos import normalize_sources
+
+        # a YAML list becomes the validated tuple (unknown names fail here, not in a data worker)
+        object.__setattr__(self, "photo_sources", normalize_sources(self.photo_sources))
 
 
 @dataclass
@@ -240,7 +290,8 @@ def _make_texture(rng: np.random.Generator, h: int, w: int, cfg: SyntheticConfig
         yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
         gx, gy = rng.uniform(-0.3, 0.3, size=2)
         shade = 1.0 + gx * (xx / w - 0.5) + gy * (yy / h - 0.5)
-        return np.clip(photo_texture(rng, h, w) * shade[..., None], 0.0, 1.0).astype(np.float32), True
+        tex = photo_texture(rng, h, w, cfg.photo_sources) * shade[..., None]
+        return np.clip(tex, 0.0, 1.0).astype(np.float32), True
     base = rng.uniform(0.1, 0.9, size=3).astype(np.float32)
     kind = rng.uniform()
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
@@ -453,6 +504,38 @@ def _curve(
     return layer
 
 
+def _zbuffer_left(layers: list[_Layer], xs: np.ndarray, ys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Left view z-buffer on disparity at points (xs, ys): (closest disparity float64, layer int16)."""
+    best_d = np.full(xs.shape, -np.inf)
+    ids = np.zeros(xs.shape, dtype=np.int16)
+    for k, layer in enumerate(layers):
+        d = layer.disparity(xs, ys)
+        closer = layer.shape.contains(xs, ys) & (d > best_d)
+        best_d[closer] = d[closer]
+        ids[closer] = k
+    return best_d, ids
+
+
+def _zbuffer_right(
+    layers: list[_Layer], xs: np.ndarray, ys: np.ndarray, canvas_w: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Right view z-buffer at right points (xs, ys) through each layer's exact inverse warp.
+
+    Returns (layer int16, -1 where no layer lands; its left x float64, the texture coordinate).
+    """
+    best_r = np.full(xs.shape, -np.inf)
+    ids = np.full(xs.shape, -1, dtype=np.int16)
+    right_xl = np.zeros(xs.shape)
+    for k, layer in enumerate(layers):
+        xl, exists = layer.left_x(xs, ys)
+        d = xl - xs
+        closer = exists & layer.shape.contains(xl, ys) & (d > best_r) & (xl <= canvas_w - 1)
+        best_r[closer] = d[closer]
+        ids[closer] = k
+        right_xl[closer] = xl[closer]
+    return ids, right_xl
+
+
 def _bilinear(tex: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Sample (H, W, C) at float x and integer-valued y (1-D arrays), clamped at the borders."""
     w = tex.shape[1]
@@ -462,6 +545,123 @@ def _bilinear(tex: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     fx = (x - x0).astype(np.float32)[:, None]
     yi = y.astype(np.int64)
     return tex[yi, x0] * (1.0 - fx) + tex[yi, x1] * fx
+
+
+# ----------------------------------------------------------------------------- area rendering
+
+# The continuous texture along a row is sum_k tex[k]·h(x - k) with h a low-pass (cut-off
+# _AREA_CUTOFF cycles per texel) windowed by a Lanczos window of _AREA_LOBES lobes. Its spectrum
+# ends (but for the window's leakage) before the texel grid's Nyquist frequency 0.5, so it does not
+# overlap its copies at ±1 and the field is stationary: for white-noise texels its variance and
+# the variance of its 1-px differences vary by 0.2 % and 0.7 % over sub-texel offsets, where
+# bilinear interpolation loses 50 % and 75 % at offset 0.5, and Keys' cubic 36 % and 61 %.
+# A lower cut-off blurs the views more; 6 taps instead of 8 leak 3.5 %. Positions are resolved to
+# 1/_AREA_PHASES texel (a table lookup instead of 8 sincs per sample; the rounding moves a sample by
+# at most 0.002 px).
+_AREA_CUTOFF = 0.4
+_AREA_LOBES = 4
+_AREA_PHASES = 256
+_AREA_TAPS = np.arange(-_AREA_LOBES + 1, _AREA_LOBES + 1)  # texel offsets from floor(x): -3 … 4
+_AREA_PAD = 2 * _AREA_LOBES  # border columns repeated around a texture before sampling it
+
+
+def _area_kernel(t: np.ndarray) -> np.ndarray:
+    """The continuous texture's reconstruction kernel h(t), t in texels (0 for |t| >= lobes)."""
+    t = np.asarray(t, dtype=np.float64)
+    fc, lobes = _AREA_CUTOFF, _AREA_LOBES
+    return np.where(np.abs(t) < lobes, 2.0 * fc * np.sinc(2.0 * fc * t) * np.sinc(t / lobes), 0.0)
+
+
+def _area_table() -> np.ndarray:
+    """(phases, taps) float32 weights of texels floor(x) + _AREA_TAPS for x at each phase of a texel.
+
+    Each row sums to 1, so a flat texture stays flat at every offset.
+    """
+    phase = np.arange(_AREA_PHASES)[:, None] / _AREA_PHASES
+    w = _area_kernel(phase - _AREA_TAPS[None, :])
+    return (w / w.sum(axis=1, keepdims=True)).astype(np.float32)
+
+
+_AREA_TABLE = _area_table()
+
+
+def _pad_texture(tex: np.ndarray) -> np.ndarray:
+    """(H, Wc, C) → (H, Wc + 2·_AREA_PAD, C) with the border columns repeated, for _sample_continuous."""
+    return np.pad(tex, ((0, 0), (_AREA_PAD, _AREA_PAD), (0, 0)), mode="edge")
+
+
+def _sample_continuous(padded: np.ndarray, x: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """The band-limited continuous texture at (x, row): (N,) float x in texels, (N,) int rows → (N, C).
+
+    ``padded`` is the texture after :func:`_pad_texture`; beyond its ends the border repeats.
+    """
+    q = np.rint(x * _AREA_PHASES).astype(np.int64)
+    base, phase = np.divmod(q, _AREA_PHASES)
+    # the taps of a sample are consecutive texels: one (C, taps) window per sample, gathered at once
+    windows = np.lib.stride_tricks.sliding_window_view(padded, len(_AREA_TAPS), axis=1)  # (H, W', C, taps)
+    start = np.clip(base + (_AREA_PAD + int(_AREA_TAPS[0])), 0, windows.shape[1] - 1)
+    taps = windows[rows, start]  # (N, C, taps)
+    return np.matmul(taps, _AREA_TABLE[phase][:, :, None])[..., 0]
+
+
+def _column_kernel(supersample: int) -> np.ndarray:
+    """(2·lobes + 1,) weights: a pixel's integral over its height, the left view's kernel along x.
+
+    Along x a left pixel averages h at its ``supersample`` sub-sample offsets; applying the same
+    weights along the columns gives both views the same sharpness in y as in x.
+    """
+    offsets = (np.arange(supersample) + 0.5) / supersample - 0.5
+    k = np.arange(-_AREA_LOBES, _AREA_LOBES + 1)
+    g = _area_kernel(offsets[:, None] - k[None, :]).mean(axis=0)
+    return (g / g.sum()).astype(np.float32)
+
+
+def _filter_columns(img: np.ndarray, kernel: np.ndarray) -> np.ndarray:
+    """(H, W, C) filtered along y with ``kernel`` (odd length), border rows repeated."""
+    r = len(kernel) // 2
+    pad = np.pad(img, ((r, r), (0, 0), (0, 0)), mode="edge")
+    h = img.shape[0]
+    out = np.zeros_like(img)
+    for i, kv in enumerate(kernel):
+        out += kv * pad[i : i + h]
+    return out
+
+
+def _shade(textures: list[np.ndarray], ids: np.ndarray, x: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """Continuous-texture colour of each sample: ids, x, rows (...) → (..., 3) float32, 0 where id < 0.
+
+    ``textures`` are the layers' textures after :func:`_pad_texture`.
+    """
+    out = np.zeros((*ids.shape, 3), dtype=np.float32)
+    for k, padded in enumerate(textures):
+        sel = ids == k
+        if sel.any():
+            out[sel] = _sample_continuous(padded, x[sel], rows[sel])
+    return out
+
+
+def _render_area(
+    layers: list[_Layer], h: int, w: int, canvas_w: int, supersample: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Left and right views, each (h, w, 3) float32 in [0, 1], as pixel-area integrals of one scene.
+
+    Sub-sample j of pixel x lies at x + (j + 1/2)/S - 1/2 in *its own* view (left or right), so a
+    right pixel covers the right view's pixel area, whatever the disparity's fraction; each
+    sub-sample is z-buffered on its own, then the S are averaged (a box filter over the pixel).
+    """
+    s = supersample
+    offsets = (np.arange(s) + 0.5) / s - 0.5  # (S,) px
+    xs = np.broadcast_to(np.arange(w, dtype=np.float64)[None, None, :] + offsets[:, None, None], (s, h, w))
+    ys = np.broadcast_to(np.arange(h, dtype=np.float64)[None, :, None], (s, h, w))
+    rows = np.broadcast_to(np.arange(h, dtype=np.int64)[None, :, None], (s, h, w))
+    _, left_id = _zbuffer_left(layers, xs, ys)
+    right_id, right_xl = _zbuffer_right(layers, xs, ys, canvas_w)
+    textures = [_pad_texture(layer.texture) for layer in layers]
+    column = _column_kernel(s)
+    left = _filter_columns(_shade(textures, left_id, xs, rows).mean(axis=0), column)
+    right = _filter_columns(_shade(textures, right_id, right_xl, rows).mean(axis=0), column)
+    # the kernel's negative lobes overshoot at sharp texture edges; radiance is never negative
+    return np.clip(left, 0.0, 1.0), np.clip(right, 0.0, 1.0)
 
 
 def _photometric(rng: np.random.Generator, img: np.ndarray) -> np.ndarray:
@@ -511,9 +711,24 @@ def _maybe_jpeg(rng: np.random.Generator, img: np.ndarray, prob: float) -> np.nd
     """JPEG-compress a uint8 RGB view with probability ``prob`` at quality 55-95 (robots send JPEG)."""
     if rng.uniform() >= prob:
         return img
+    return _jpeg(img, int(rng.integers(55, 96)))
+
+
+def _maybe_jpeg_pair(
+    rng: np.random.Generator, left: np.ndarray, right: np.ndarray, prob: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """With probability ``prob``, JPEG-compress both views, at qualities q ~ U{55..95} and q ± 5."""
+    if rng.uniform() >= prob:
+        return left, right
+    quality = int(rng.integers(55, 96))
+    quality_r = int(np.clip(quality + int(rng.integers(-5, 6)), 55, 95))
+    return _jpeg(left, quality), _jpeg(right, quality_r)
+
+
+def _jpeg(img: np.ndarray, quality: int) -> np.ndarray:
+    """A uint8 (H, W, 3) RGB view after a JPEG round trip at ``quality`` (OpenCV's encoder)."""
     import cv2
 
-    quality = int(rng.integers(55, 96))
     ok, buf = cv2.imencode(".jpg", img[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, quality])
     decoded = cv2.imdecode(buf, cv2.IMREAD_COLOR) if ok else None
     if decoded is None:
@@ -523,6 +738,59 @@ def _maybe_jpeg(rng: np.random.Generator, img: np.ndarray, prob: float) -> np.nd
 
 def _to_uint8(img: np.ndarray) -> np.ndarray:
     return np.clip(np.round(img * 255.0), 0, 255).astype(np.uint8)
+
+
+@dataclass
+class _Views:
+    """Both views of a set of layers before any photometric change.
+
+    left, right: float32 (H, W, 3) radiance in [0, 1]; disparity: float32 (H, W) px at the left pixel
+    centres; occlusion: bool (H, W); left_id: int16 (H, W) layer at the left pixel centres.
+    """
+
+    left: np.ndarray
+    right: np.ndarray
+    disparity: np.ndarray
+    occlusion: np.ndarray
+    left_id: np.ndarray
+
+
+def _render_views(layers: list[_Layer], cfg: SyntheticConfig, canvas_w: int) -> _Views:
+    """Render ``layers`` (textures ``canvas_w`` wide) at cfg's size, in cfg's ``render`` mode."""
+    h, w = cfg.height, cfg.width
+    n = len(layers)
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+
+    # at the pixel centres (the ground truth and the maps, in both modes): the left view's z-buffer
+    # on disparity, and the right view's through each layer's exact inverse warp
+    best_d, left_id = _zbuffer_left(layers, xx, yy)
+    disparity = best_d.astype(np.float32)
+    right_id, right_xl = _zbuffer_right(layers, xx, yy, canvas_w)
+
+    if cfg.render == "area":
+        left, right = _render_area(layers, h, w, canvas_w, cfg.supersample)
+    else:
+        left = np.zeros((h, w, 3), dtype=np.float32)
+        right = np.zeros((h, w, 3), dtype=np.float32)
+        for k in range(n):
+            sel = left_id == k
+            if sel.any():
+                left[sel] = layers[k].texture[:, :w][sel]
+            sel_r = right_id == k
+            if sel_r.any():
+                ys, _ = np.nonzero(sel_r)
+                right[sel_r] = _bilinear(layers[k].texture, right_xl[sel_r], ys)
+
+    # occlusion: the right pixels around x - d must show the same layer
+    xr = xx - disparity
+    x0 = np.floor(xr).astype(np.int64)
+    in_view = x0 >= 0
+    x0c = np.clip(x0, 0, w - 1)
+    x1c = np.clip(x0 + 1, 0, w - 1)
+    rows = yy.astype(np.int64)
+    same = (right_id[rows, x0c] == left_id) & (right_id[rows, x1c] == left_id)
+    occlusion = ~(in_view & same)
+    return _Views(left, right, disparity, occlusion, left_id)
 
 
 def generate_scene(cfg: SyntheticConfig, rng: np.random.Generator) -> SyntheticScene:
@@ -538,52 +806,9 @@ def generate_scene(cfg: SyntheticConfig, rng: np.random.Generator) -> SyntheticS
     h, w = cfg.height, cfg.width
     canvas_w = w + int(np.ceil(cfg.max_disparity)) + 2
     layers = _scene_layers(rng, cfg, canvas_w)
-    n = len(layers)
-    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
-
-    # left view: z-buffer on disparity over layers evaluated at the pixel grid
-    best_d = np.full((h, w), -np.inf)
-    left_id = np.zeros((h, w), dtype=np.int16)
-    for k, layer in enumerate(layers):
-        d = layer.disparity(xx, yy)
-        closer = layer.shape.contains(xx, yy) & (d > best_d)
-        best_d[closer] = d[closer]
-        left_id[closer] = k
-    disparity = best_d.astype(np.float32)
-
-    # right view: each layer's exact inverse warp x_l = (x_r + a + c*y) / (1 - b), z-buffered
-    best_r = np.full((h, w), -np.inf)
-    right_id = np.full((h, w), -1, dtype=np.int16)
-    right_xl = np.zeros((h, w))
-    for k, layer in enumerate(layers):
-        xl, exists = layer.left_x(xx, yy)
-        d = xl - xx
-        closer = exists & layer.shape.contains(xl, yy) & (d > best_r) & (xl <= canvas_w - 1)
-        best_r[closer] = d[closer]
-        right_id[closer] = k
-        right_xl[closer] = xl[closer]
-
-    left = np.zeros((h, w, 3), dtype=np.float32)
-    right = np.zeros((h, w, 3), dtype=np.float32)
+    views = _render_views(layers, cfg, canvas_w)
+    left, right, left_id = views.left, views.right, views.left_id
     textured_layer = np.array([layer.textured for layer in layers])
-    for k in range(n):
-        sel = left_id == k
-        if sel.any():
-            left[sel] = layers[k].texture[:, :w][sel]
-        sel_r = right_id == k
-        if sel_r.any():
-            ys, _ = np.nonzero(sel_r)
-            right[sel_r] = _bilinear(layers[k].texture, right_xl[sel_r], ys)
-
-    # occlusion: the right pixels around x - d must show the same layer
-    xr = xx - disparity
-    x0 = np.floor(xr).astype(np.int64)
-    in_view = x0 >= 0
-    x0c = np.clip(x0, 0, w - 1)
-    x1c = np.clip(x0 + 1, 0, w - 1)
-    rows = yy.astype(np.int64)
-    same = (right_id[rows, x0c] == left_id) & (right_id[rows, x1c] == left_id)
-    occlusion = ~(in_view & same)
 
     if cfg.photometric:
         if rng.uniform() < cfg.blur_prob:
@@ -597,13 +822,16 @@ def generate_scene(cfg: SyntheticConfig, rng: np.random.Generator) -> SyntheticS
         right = _photometric(rng, right)
     left_u8, right_u8 = _to_uint8(left), _to_uint8(right)
     if cfg.photometric and cfg.jpeg_prob > 0:
-        left_u8 = _maybe_jpeg(rng, left_u8, cfg.jpeg_prob)
-        right_u8 = _maybe_jpeg(rng, right_u8, cfg.jpeg_prob)
+        if cfg.jpeg_mode == "paired":
+            left_u8, right_u8 = _maybe_jpeg_pair(rng, left_u8, right_u8, cfg.jpeg_prob)
+        else:
+            left_u8 = _maybe_jpeg(rng, left_u8, cfg.jpeg_prob)
+            right_u8 = _maybe_jpeg(rng, right_u8, cfg.jpeg_prob)
     return SyntheticScene(
         left=left_u8,
         right=right_u8,
-        disparity=disparity,
-        occlusion=occlusion,
+        disparity=views.disparity,
+        occlusion=views.occlusion,
         layers=left_id,
         textured=textured_layer[left_id],
     )

@@ -33,6 +33,26 @@ def test_sgbm_matches_synthetic_scenes() -> None:
     assert res.sparsification is None  # SGBM has no uncertainty
 
 
+def test_summary_reports_pixel_locking(tmp_path: Path) -> None:
+    from model.evaluate import _write_outputs
+
+    ds = SyntheticDataset(SyntheticConfig(height=64, width=128, max_disparity=48), length=2, seed=1000)
+
+    def integer(left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, None]:
+        return np.full(left.shape[:2], 12.0, np.float32), None
+
+    def half_way(left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, None]:
+        return np.full(left.shape[:2], 12.5, np.float32), None
+
+    locked, between = evaluate(ds, {"integer": integer, "half": half_way})
+    assert locked.pixel_locking["locking"] == 1.0 and locked.pixel_locking["near_even"] == 1.0
+    assert locked.pixel_locking["pixels"] == locked.pooled["pixels"] == 2 * 64 * 128
+    assert between.pixel_locking["locking"] == 0.0 and between.pixel_locking["histogram"][5] == 1.0
+    _write_outputs([locked, between], tmp_path, {})
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert [m["pixel_locking"]["locking"] for m in summary["methods"]] == [1.0, 0.0]
+
+
 @pytest.mark.slow
 def test_cli_on_motorcycle_prints_table(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "ev"

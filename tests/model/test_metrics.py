@@ -5,7 +5,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from model.metrics import ErrorCounts, error_counts, mean_of_images, sparsification, valid_pixels
+from model.metrics import (
+    UNIFORM_LOCKING,
+    ErrorCounts,
+    FractionCounts,
+    error_counts,
+    fraction_counts,
+    mean_of_images,
+    sparsification,
+    valid_pixels,
+)
 
 
 def test_metrics_by_hand() -> None:
@@ -54,3 +63,39 @@ def test_sparsification_by_hand_and_oracle() -> None:
     assert inverse.ause_epe > 0
     with pytest.raises(ValueError, match="fractions"):
         sparsification(err, err, fractions=(0.0, 1.0))
+
+
+def test_fraction_counts_by_hand() -> None:
+    # frac: 0.05 (bin 0, near 10), 0.95 (bin 9, near 12), 0.5 (bin 5), 0.25 (bin 2), 0.12 (bin 1);
+    # mod 2: 0.05 (near even), 1.95 (near even), 1.5, 0.25, 1.12; NaN and masked-out values ignored
+    d = np.array([[10.05, 11.95, 7.5, np.nan], [-0.75, 3.12, 99.0, 4.0]])
+    mask = np.array([[True, True, True, True], [True, True, False, True]])
+    c = fraction_counts(d, mask)
+    assert c.n == 6 and c.near_integer == 3 and c.near_even == 3 and c.near_odd == 0
+    np.testing.assert_array_equal(c.full, [2, 1, 1, 0, 0, 1, 0, 0, 0, 1])  # 4.0 and 10.05 in bin 0
+    # frac(d/2): 0.025, 0.975, 0.75, 0.625 (-0.75 mod 2 = 1.25), 0.56, 0.0
+    np.testing.assert_array_equal(c.half, [2, 0, 0, 0, 0, 1, 1, 1, 0, 1])
+    m = c.metrics()
+    assert m["locking"] == pytest.approx(0.5) and m["histogram"][0] == pytest.approx(2 / 6)
+    assert sum(m["half_histogram"]) == pytest.approx(1.0)
+    assert np.isnan(FractionCounts.empty().metrics()["locking"])
+
+
+def test_fraction_counts_tell_locking_apart() -> None:
+    rng = np.random.default_rng(0)
+    uniform = fraction_counts(rng.uniform(0.0, 90.0, 200_000))
+    assert uniform.metrics()["locking"] == pytest.approx(UNIFORM_LOCKING, abs=0.005)
+    assert np.allclose(uniform.metrics()["histogram"], 0.1, atol=0.005)
+    # snapped to full-resolution integers (± 0.05 px): frac(d/2) peaks at 0 and 0.5 alike
+    full_lock = fraction_counts(np.round(rng.uniform(0.0, 90.0, 200_000)) + rng.uniform(-0.05, 0.05, 200_000))
+    fm = full_lock.metrics()
+    assert fm["locking"] == pytest.approx(1.0)
+    assert fm["near_even"] == pytest.approx(0.5, abs=0.01) and fm["near_odd"] == pytest.approx(0.5, abs=0.01)
+    # snapped to even integers (integer planes of a half-resolution stage, times 2): 0 only
+    half_lock = fraction_counts(2.0 * np.round(rng.uniform(0.0, 45.0, 200_000)) + rng.uniform(-0.05, 0.05, 200_000))
+    hm = half_lock.metrics()
+    assert hm["near_even"] == pytest.approx(1.0) and hm["near_odd"] == 0.0
+    assert hm["half_histogram"][4] + hm["half_histogram"][5] == 0.0
+    # pooling adds counts, as the benchmarks pool pixels
+    pooled = uniform + half_lock
+    assert pooled.n == 400_000 and pooled.near_even == uniform.near_even + half_lock.near_even
