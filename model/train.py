@@ -60,7 +60,7 @@ from model.config import Activation, CFNetConfig
 from model.data.augment import AugmentConfig
 from model.data.datasets import StereoDataset, TrainStream, build_dataset, collate_samples
 from model.losses import REFERENCE_WEIGHTS, cfnet_loss_terms
-from model.metrics import ErrorCounts, error_counts
+from model.metrics import ErrorCounts, FractionCounts, error_counts, fraction_counts
 from model.precision import cpu_bf16_native, cpu_isa_summary
 from model.preprocess import pad_top_right, to_normalized_tensor
 
@@ -272,7 +272,8 @@ def _autocast_dtype(device: torch.device, precision: Precision) -> torch.dtype |
 def validate(
     net: torch.nn.Module, dataset: StereoDataset, device: torch.device, max_pairs: int, max_disparity: float
 ) -> dict[str, float]:
-    """EPE / bad-3 / D1 of ``net`` (eval mode) over up to ``max_pairs`` pairs, pooled over pixels.
+    """EPE / bad-1 / bad-3 / D1 and pixel locking of ``net`` (eval mode) over up to ``max_pairs``
+    pairs, pooled over pixels.
 
     Pairs are padded to /32 at the top and right and the prediction cropped back. Ground truth at or
     beyond ``max_disparity`` is excluded, as in training.
@@ -280,6 +281,7 @@ def validate(
     was_training = net.training
     net.eval()
     total = ErrorCounts()
+    fractions = FractionCounts.empty()
     try:
         with torch.inference_mode():
             for i in range(min(max_pairs, len(dataset))):
@@ -295,10 +297,21 @@ def validate(
                 disp = out.disparity[0, pad.top : pad.top + h, :w].float().cpu().numpy()
                 mask = s.disparity < max_disparity
                 total = total + error_counts(disp, s.disparity, mask)
+                fractions = fractions + fraction_counts(disp, mask & (s.disparity > 0))
     finally:
         net.train(was_training)
     m = total.metrics()
-    return {"epe": m["epe"], "bad3": m["bad3"], "d1": m["d1"], "pixels": float(total.n)}
+    locking = fractions.metrics()["locking"]
+    assert isinstance(locking, float)
+    return {
+        "epe": m["epe"],
+        "bad1": m["bad1"],
+        "bad3": m["bad3"],
+        "d1": m["d1"],
+        # share of predictions within 0.1 px of an integer (0.2 when fractions are uniform)
+        "locking": locking,
+        "pixels": float(total.n),
+    }
 
 
 def _data_worker_init(worker_id: int) -> None:
@@ -588,22 +601,26 @@ class Trainer:
                     val = validate(self.net, self.val_set, self.device, cfg.val_max_pairs, cfg.max_disparity)
                     self._log({"step": self.step, "val": val})
                     logger.info(
-                        "step %d validation: EPE %.3f px, bad3 %.2f %%, D1 %.2f %%",
+                        "step %d validation: EPE %.3f px, bad1 %.2f %%, bad3 %.2f %%, D1 %.2f %%, locking %.3f",
                         self.step,
                         val["epe"],
+                        val["bad1"],
                         val["bad3"],
                         val["d1"],
+                        val["locking"],
                     )
                     last.update({f"val_{k}": v for k, v in val.items()})
                 if self.monitor_set is not None and (self.step % cfg.monitor_every == 0 or self.step == end):
                     mon = validate(self.net, self.monitor_set, self.device, len(self.monitor_set), cfg.max_disparity)
                     self._log({"step": self.step, "monitor": mon, "monitor_set": self.monitor_set.name})
                     logger.info(
-                        "step %d monitor %s: EPE %.3f px, bad3 %.2f %%",
+                        "step %d monitor %s: EPE %.3f px, bad1 %.2f %%, bad3 %.2f %%, locking %.3f",
                         self.step,
                         self.monitor_set.name,
                         mon["epe"],
+                        mon["bad1"],
                         mon["bad3"],
+                        mon["locking"],
                     )
                 due_time = time.monotonic() - self._last_ckpt_time >= cfg.checkpoint_minutes * 60
                 due_step = cfg.checkpoint_every is not None and self.step % cfg.checkpoint_every == 0
