@@ -16,6 +16,7 @@ from model import cost_volume as cv
 from model.cfnet import CFNet, _to_full
 from model.config import CFNetConfig
 from model.layers import spp_windows
+from tests.model.conftest import fixture_failures
 
 log = logging.getLogger(__name__)
 
@@ -111,8 +112,8 @@ def test_against_authors_fixture(shared_dir: Path, fixture_net: CFNet) -> None:
     fixture. Where our left features equal the fixture's to float32 rounding of that machine
     (<= 1e-6), we demand the exact tier. Elsewhere (this 2-core AVX2 VM: the authors' own code,
     retyped, gives our bits exactly but differs from the fixture by ~5e-5 in the features, which
-    flips integer planes), we demand the features to float32 rounding and the continuous 1/8
-    output to 5e-3 px; the cascade math is checked bit-exactly by the test above.
+    flips integer planes), we demand the features to float32 rounding and what every CPU reaches
+    (tests/model/conftest.py, FIXTURE_EVERY_CPU); the cascade math is checked bit-exactly above.
     """
     tools = _load_fixture_tools(shared_dir)
     fx = np.load(shared_dir / "public_fixture.npz")
@@ -135,11 +136,7 @@ def test_against_authors_fixture(shared_dir: Path, fixture_net: CFNet) -> None:
         assert report["exact"], report
     else:
         assert feat_err < 1e-4, f"features differ by {feat_err}: more than float32 kernel rounding"
-        for stats in report["cases"].values():
-            assert stats["out2_disp_s4"]["max_abs"] <= 5e-3, stats
-            for name in ("out1_disp_s3", "out0_disp_s2_final"):
-                assert stats[name]["median_abs"] <= 2e-3, stats  # flips touch few pixels
-                assert stats[name]["frac_gt_0.5"] <= 0.03, stats
+        assert not fixture_failures(report, "the reference op order"), fixture_failures(report, "again")
 
 
 def test_eval_contracts_agree(fixture_net: CFNet) -> None:

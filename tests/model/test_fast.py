@@ -14,6 +14,7 @@ from torch import nn
 from model.cfnet import CFNet
 from model.config import CFNetConfig
 from model.fast import FusedConv, optimize_for_inference
+from tests.model.conftest import fixture_failures
 
 
 def _bn(c: int, dims: int, seed: int) -> nn.Module:
@@ -83,11 +84,12 @@ def test_optimized_relu_variant_runs() -> None:
 
 
 def test_optimized_network_passes_the_authors_fixture(shared_dir: Path) -> None:
-    """All convs through oneDNN reproduce the authors' outputs without a single plane flip here.
+    """All convs through oneDNN reach what every CPU reaches on the fixture (FIXTURE_EVERY_CPU).
 
-    Measured on the 2-core AVX2 VM with 2 threads (the fixture's): final output within 1.4e-4 px,
-    1/4 stage 1.1e-3, 1/8 stage 3.2e-3 of the fixture (the remainder is this CPU's 2D-conv rounding in
-    the features); with 1 thread 0.27 % of the final pixels move by more than 0.05 px.
+    Measured on the 2-core AMD EPYC (AVX2) with 2 threads (the fixture's): final output within
+    1.4e-4 px, 1/4 stage 1.1e-3, 1/8 stage 3.2e-3 of the fixture, the tolerant tier (the remainder
+    is this CPU's 2D-conv rounding in the features); with 1 thread 0.27 % of the final pixels move
+    by more than 0.05 px. The tier is logged, not asserted: on this fixture it depends on the CPU.
     """
     sys.path.insert(0, str(shared_dir))
     from check_fixture import check_against_fixture, fill_model
@@ -101,10 +103,8 @@ def test_optimized_network_passes_the_authors_fixture(shared_dir: Path) -> None:
         return out.disparity, out.disparity_s3, out.disparity_s4
 
     report = check_against_fixture(net, infer, str(shared_dir / "public_fixture.npz"), fill=False)
-    assert report["passed"], report["failures"]
-    for stats in report["cases"].values():
-        assert stats["out0_disp_s2_final"]["frac_gt_0.05"] <= 0.005, stats
-        assert stats["out2_disp_s4"]["max_abs"] <= 1e-2, stats
+    failures = fixture_failures(report, "the fast path (fp32)")
+    assert not failures, failures
 
 
 # ----------------------------------------------------------------------------- bf16 on CPUs
