@@ -12,13 +12,19 @@ TORCH_FIND_LINKS ?= /opt/wheels
 # unlisted or with another hash), then this project editable without build isolation (its build
 # requirements are in the lock too, so no build step fetches an unpinned setuptools).
 PYTHON ?= python3
+SHELL := /bin/bash
+# pip's notes about index locations of the machine's pip.conf that do not exist, and setuptools'
+# note about editable installs, are not this build's: filtered, keeping pip's exit status
+QUIET_PIP = 2>&1 | { grep -v -e "is ignored: it is neither a file nor a directory" || true; }
 
 .venv/.installed: pyproject.toml $(LOCK)
 	@$(PYTHON) -c 'import sys; sys.exit(sys.version_info[:2] != (3, 11))' || \
 		{ echo "the lock files are for CPython 3.11: PYTHON=python3.11 make install" >&2; exit 1; }
 	$(PYTHON) -m venv .venv
-	.venv/bin/pip install -q --require-hashes --no-deps --find-links "$(TORCH_FIND_LINKS)" -r "$(LOCK)"
-	.venv/bin/pip install -q --no-deps --no-build-isolation -e .
+	set -o pipefail; .venv/bin/pip install -q --require-hashes --no-deps --find-links "$(TORCH_FIND_LINKS)" \
+		-r "$(LOCK)" $(QUIET_PIP)
+	set -o pipefail; PYTHONWARNINGS="ignore:Editable installation" \
+		.venv/bin/pip install -q --no-deps --no-build-isolation -e . $(QUIET_PIP)
 	.venv/bin/pip check >/dev/null || { .venv/bin/pip check; exit 1; }
 	$(PY) -m service.proto_gen
 	touch $@
