@@ -6,7 +6,7 @@ LOCK ?= requirements/dev.lock
 # where pip finds the CPU build of torch (PyPI has none for Linux; its hash is in the lock)
 TORCH_FIND_LINKS ?= /opt/wheels
 
-.PHONY: install serve test lint typecheck bench bench-service gpu-check proto deploy-check image image-gpu lock stack-test clean
+.PHONY: install serve test lint typecheck bench bench-service bench-ros2 gpu-check proto deploy-check image image-gpu lock stack-test clean
 
 # A fresh virtual environment exactly as the lock says: pinned, hash-checked (pip refuses anything
 # unlisted or with another hash), then this project editable without build isolation (its build
@@ -57,6 +57,9 @@ bench: .venv/.installed  ## forward-pass timing table of the README (CPU, 2 thre
 
 bench-service: .venv/.installed  ## service overhead and throughput table of the README
 	$(PY) bench/bench_service.py
+
+bench-ros2: .venv/.installed  ## the ROS 2 node's overhead per 640x480 frame (docs/ros2.md)
+	$(PY) bench/bench_ros2.py
 
 GPU_CHECK_DEVICE ?= cuda
 gpu-check:  ## the GPU check into one results file (docs/gpu.md); GPU_CHECK_DEVICE=cpu dry-runs it

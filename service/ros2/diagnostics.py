@@ -1,0 +1,173 @@
+"""The node's counters and timings, and the ``diagnostic_msgs/DiagnosticArray`` that shows them.
+
+Frames are counted where they end, so that (once nothing is in flight)
+``pairs = out + skipped + failed + dropped_pairs + idle``:
+
+* ``images_in``: images received (both sides), ``infos_in``: camera_infos received;
+  ``images_unpaired``: dropped without a partner;
+  ``dropped_bad_image`` / ``dropped_encoding``: images that could not be read;
+* ``pairs`` (*frames in*): stereo pairs made; ``dropped_size_mismatch``: pairs whose left and
+  right sizes differ; ``idle``: pairs nobody subscribed to (not sent);
+* ``answered``: pairs the service answered; ``out``: answered and published; ``skipped``: stale
+  (``skipped_local``: replaced in the mailbox by a newer pair before being sent,
+  ``skipped_service``: skipped by the service); ``failed``: answered with an error, or lost in
+  flight when the stream broke;
+* ``lost_in_transport``: images the middleware reports lost before they reached the node.
+
+Timings (ms, p50/p90/max over the last 200): the service's round trip (sent to answered), and
+what the node itself spends per frame: converting the two images, making the outputs (disparity,
+depth, cloud) and publishing them; ``callback_*`` are the executor's callbacks, which stay short
+because none waits for the service (``callback_max_ever_ms``: since start, first calls included).
+``cpu_executor_s``, ``cpu_link_s`` and ``cpu_publisher_s``: CPU seconds since start of the
+executor's callbacks, the gRPC loop thread and the publishing thread (wall times on a busy
+machine include waiting for a core; these do not).
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from service.ros2.bridge import BridgeStatus, ConnectionState
+
+COUNTERS = (
+    "images_in",
+    "infos_in",
+    "images_unpaired",
+    "dropped_bad_image",
+    "dropped_encoding",
+    "pairs",
+    "dropped_size_mismatch",
+    "idle",
+    "answered",
+    "out",
+    "skipped_local",
+    "skipped_service",
+    "failed",
+    "lost_in_transport",
+)
+TIMINGS = ("round_trip", "convert", "outputs", "publish", "callback")
+#: DiagnosticStatus levels (diagnostic_msgs uses one byte).
+OK, WARN, ERROR = 0, 1, 2
+
+
+@dataclass
+class NodeStats:
+    """Thread-safe counters (:data:`COUNTERS`) and timing windows (:data:`TIMINGS`, seconds)."""
+
+    window: int = 200
+    counts: dict[str, int] = field(default_factory=lambda: dict.fromkeys(COUNTERS, 0))
+    timings: dict[str, deque[float]] = field(default_factory=dict)
+    callback_max_s: float = 0.0
+    #: CPU seconds by role (``executor`` callbacks, ``publisher`` thread), from ``time.thread_time``
+    cpu_s: dict[str, float] = field(default_factory=lambda: {"executor": 0.0, "publisher": 0.0})
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+
+    def __post_init__(self) -> None:
+        self.timings = {name: deque(maxlen=self.window) for name in TIMINGS}
+
+    def add(self, name: str, n: int = 1) -> None:
+        with self._lock:
+            self.counts[name] += n
+
+    def time(self, name: str, seconds: float) -> None:
+        with self._lock:
+            self.timings[name].append(seconds)
+
+    def callback(self, seconds: float) -> None:
+        with self._lock:
+            self.timings["callback"].append(seconds)
+            self.callback_max_s = max(self.callback_max_s, seconds)
+
+    def cpu(self, role: str, seconds: float) -> None:
+        with self._lock:
+            self.cpu_s[role] += seconds
+
+    def cpu_snapshot(self) -> dict[str, float]:
+        with self._lock:
+            return dict(self.cpu_s)
+
+    def snapshot(self) -> tuple[dict[str, int], dict[str, tuple[float, float, float]], float]:
+        """Counts, timings as (p50, p90, max) ms (NaN before the first), the longest callback ms."""
+        with self._lock:
+            counts = dict(self.counts)
+            samples = {name: np.asarray(values, dtype=np.float64) for name, values in self.timings.items()}
+            callback = self.callback_max_s
+        timings = {
+            name: (
+                (float(np.percentile(v, 50)) * 1e3, float(np.percentile(v, 90)) * 1e3, float(v.max()) * 1e3)
+                if v.size
+                else (float("nan"),) * 3
+            )
+            for name, v in samples.items()
+        }
+        return counts, timings, callback * 1e3
+
+
+@dataclass(frozen=True)
+class CameraState:
+    """Whether the last pair had a usable camera model, and why not (``docs/ros2.md``)."""
+
+    ok: bool = False
+    reason: str = "no pair yet"
+
+
+def status_values(
+    stats: NodeStats, link: BridgeStatus, camera: CameraState, graph: dict[str, int]
+) -> tuple[int, str, list[tuple[str, str]]]:
+    """``(level, message, [(key, value), ...])`` of the node's DiagnosticStatus; ``graph``: the
+    subscribers of each output and the publishers of each input, by name."""
+    counts, timings, callback_ms = stats.snapshot()
+    problems = []
+    level = OK
+    if link.state != ConnectionState.CONNECTED:
+        level = ERROR
+        problems.append(f"service {link.state.value}" + (f": {link.last_error}" if link.last_error else ""))
+    if not camera.ok:
+        level = max(level, WARN)
+        problems.append(f"no depth or points2: {camera.reason}")
+    message = "; ".join(problems) if problems else "ok"
+    values: list[tuple[str, str]] = [
+        ("connection", link.state.value),
+        ("last_error", link.last_error),
+        ("weights_id", link.weights_id),
+        ("random_weights", str(link.random_weights).lower()),
+        ("max_disparity", f"{link.max_disparity:g}"),
+        ("connections", str(link.connections)),
+        ("in_flight", str(link.in_flight)),
+        ("pending", str(link.pending)),
+        ("camera_info", "ok" if camera.ok else camera.reason),
+        ("frames_in", str(counts["pairs"])),
+        ("frames_out", str(counts["out"])),
+        ("frames_skipped", str(counts["skipped_local"] + counts["skipped_service"])),
+        ("frames_unpaired", str(counts["images_unpaired"])),
+    ]
+    values += [(name, str(value)) for name, value in counts.items()]
+    for name, (p50, p90, peak) in timings.items():
+        values += [(f"{name}_p50_ms", f"{p50:.3f}"), (f"{name}_p90_ms", f"{p90:.3f}")]
+        values.append((f"{name}_max_ms", f"{peak:.3f}"))
+    values.append(("callback_max_ever_ms", f"{callback_ms:.3f}"))
+    # Cumulative CPU by thread: divided by frames_out, what the node spends per frame.
+    values += [(f"cpu_{role}_s", f"{seconds:.6f}") for role, seconds in stats.cpu_snapshot().items()]
+    values.append(("cpu_link_s", f"{link.loop_cpu_s:.6f}"))
+    values += [(key, str(n)) for key, n in graph.items()]
+    return level, message, values
+
+
+def diagnostic_array(
+    stamp: Any, name: str, hardware_id: str, level: int, message: str, values: list[tuple[str, str]]
+) -> Any:
+    """The ``diagnostic_msgs/DiagnosticArray`` with one status (imports the ROS message types)."""
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
+    status = DiagnosticStatus(
+        level=bytes([level]), name=name, message=message, hardware_id=hardware_id,
+        values=[KeyValue(key=k, value=v) for k, v in values],
+    )  # fmt: skip
+    array = DiagnosticArray(status=[status])
+    array.header.stamp = stamp
+    return array
