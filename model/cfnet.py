@@ -3,7 +3,10 @@
 Two forward contracts:
   * :meth:`CFNet.infer` (eval): final, 1/4-stage and 1/8-stage disparities *and* their
     uncertainties, as a typed :class:`CFNetOutput`;
-  * :meth:`CFNet.forward_train` (train): the nine outputs the reference loss supervises.
+  * :meth:`CFNet.forward_train` (train): the nine outputs the reference loss supervises;
+    :meth:`CFNet.forward_train_with_distributions` returns the same nine plus the two cascade
+    stages' distributions over their hypothesis planes (:class:`TrainOutput`), for losses that
+    supervise the distribution itself (``model.losses.subpixel_loss``).
 ``forward`` keeps the reference's own contract (nine-list in train mode, ``([d2], [d3], [d4])`` in
 eval) so code written for the authors' model keeps working.
 
@@ -40,6 +43,47 @@ class CFNetOutput:
     uncertainty_s3: torch.Tensor
     disparity_s4: torch.Tensor
     uncertainty_s4: torch.Tensor
+
+
+@dataclass(frozen=True)
+class StageDistribution:
+    """A cascade stage's distribution over its hypothesis planes, on the stage's own grid (training).
+
+    Attributes:
+        logits: B×N×h×w scores of the stage's last head; ``softmax(logits, dim=1)`` is the
+            distribution whose expectation over ``planes`` is the stage's disparity (no negation).
+            In the autograd graph of the forward that made it.
+        planes: B×N×h×w hypothesis disparities in pixels of the stage's grid (full-resolution px
+            divided by ``scale``): integers, non-decreasing along N, possibly repeated, no gradient.
+        scale: full-resolution px per grid px: 2 for s2 (h×w = H/2×W/2, N = samples_s2 + 2 = 12),
+            4 for s3 (H/4×W/4, N = samples_s3 + 2 = 16). The stage's full-resolution output is
+            ``_to_full(Σ_n p_n·planes_n, scale, (H, W))``: bilinear, align_corners=True.
+    """
+
+    logits: torch.Tensor
+    planes: torch.Tensor
+    scale: int
+
+    @property
+    def prob(self) -> torch.Tensor:
+        """B×N×h×w softmax probabilities over the planes (sum 1 along dim 1)."""
+        return F.softmax(self.logits, dim=1)
+
+
+@dataclass(frozen=True)
+class TrainOutput:
+    """:meth:`CFNet.forward_train_with_distributions`: the nine outputs and two stage distributions.
+
+    Attributes:
+        disparities: the nine B×H×W full-resolution disparities (px) of :meth:`CFNet.forward_train`,
+            the same tensors in the same order.
+        s3: the 1/4 stage's final head over its 16 planes (the distribution behind ``disparities[5]``).
+        s2: the 1/2 stage's final head over its 12 planes (behind ``disparities[8]``, the final output).
+    """
+
+    disparities: list[torch.Tensor]
+    s3: StageDistribution
+    s2: StageDistribution
 
 
 @dataclass
@@ -287,6 +331,23 @@ class CFNet(nn.Module):
 
         Order: pred0_4, pred1_4, pred2_s4, pred0_s3, predmid_s3, pred1_s3, pred0_s2, predmid_s2, pred1_s2.
         """
+        return self._train(left, right)[0]
+
+    def forward_train_with_distributions(self, left: torch.Tensor, right: torch.Tensor) -> TrainOutput:
+        """:meth:`forward_train` plus the s3 and s2 distributions over their planes (training only).
+
+        The same computation (the nine outputs are bit-identical to :meth:`forward_train`'s): the
+        stage logits and planes are tensors that forward already makes, returned instead of dropped.
+        """
+        outs, st3, st2 = self._train(left, right)
+        return TrainOutput(
+            disparities=outs,
+            s3=StageDistribution(logits=st3.logits, planes=st3.samples, scale=4),
+            s2=StageDistribution(logits=st2.logits, planes=st2.samples, scale=2),
+        )
+
+    def _train(self, left: torch.Tensor, right: torch.Tensor) -> tuple[list[torch.Tensor], _Cascade, _Cascade]:
+        """The training forward shared by both training contracts: (nine outputs, s3, s2)."""
         H, W = left.shape[2], left.shape[3]  # symbolic under torch.export
         D = self.config.max_disparity
         cost0_4, out1_4, d4, _, st3, st2 = self._stages(left, right)
@@ -300,7 +361,7 @@ class CFNet(nn.Module):
             prob = F.softmax(head(x).squeeze(1), dim=1)
             return _to_full(cv.regression_over_samples(prob, samples), scale, (H, W))
 
-        return [
+        outs = [
             dense(self.classif0, cost0_4),
             dense(self.classif1, out1_4),
             _to_full(d4, 8, (H, W)),
@@ -311,6 +372,7 @@ class CFNet(nn.Module):
             sparse(self.confidence_classifmid_s2, st2.out1, st2.samples, 2),
             _to_full(st2.disparity, 2, (H, W)),
         ]
+        return outs, st3, st2
 
     def forward(
         self, left: torch.Tensor, right: torch.Tensor

@@ -13,7 +13,9 @@ What a run does:
 
 * Adam(β = 0.9, 0.999), the reference's step schedule ("e1,e2,...:r" divides the LR by r at each
   listed milestone reached), counted in epochs (the reference) or steps (``schedule_unit: step``);
-* the loss of §13 on the nine training outputs;
+* the loss of §13 on the nine training outputs, plus, opt-in (``subpixel_weight`` > 0), the
+  cross-entropy of the cascade stages' distributions against a two-hot target of the ground truth
+  (:func:`model.losses.subpixel_loss`);
 * optional ReLU-then-Mish switch training: the run starts with ``activation: relu`` and at step
   ``switch_to_mish_at`` builds the Mish network and loads the ReLU network's state dict (the layouts
   are identical); the optimizer restarts, as a second reference run with ``--loadckpt`` would;
@@ -59,7 +61,7 @@ from model.checkpoint import load_checkpoint, load_into, save_checkpoint
 from model.config import Activation, CFNetConfig
 from model.data.augment import AugmentConfig
 from model.data.datasets import StereoDataset, TrainStream, build_dataset, collate_samples
-from model.losses import REFERENCE_WEIGHTS, cfnet_loss_terms
+from model.losses import REFERENCE_WEIGHTS, cfnet_loss_terms, subpixel_loss
 from model.metrics import ErrorCounts, FractionCounts, error_counts, fraction_counts
 from model.precision import cpu_bf16_native, cpu_isa_summary
 from model.preprocess import pad_top_right, to_normalized_tensor
@@ -112,6 +114,10 @@ class TrainConfig:
         log_every, val_every: in steps. val_max_pairs: at most this many validation pairs.
         checkpoint_minutes: wall-clock interval between checkpoints; checkpoint_every: also every N
             steps (None: time only). keep_checkpoints: how many periodic checkpoints to keep.
+        subpixel_weight: weight of :func:`model.losses.subpixel_loss` (nats) added to the reference
+            loss for each stage of ``subpixel_stages``; 0 (default): the reference loss exactly, and
+            the stage distributions are not even returned. docs/training.md gives the measured 0.7.
+        subpixel_stages: the stages it supervises: "s2" (1/2, the final output) and/or "s3" (1/4).
     """
 
     name: str = "run"
@@ -143,6 +149,8 @@ class TrainConfig:
     checkpoint_every: int | None = None
     keep_checkpoints: int = 2
     out_dir: str | None = None
+    subpixel_weight: float = 0.0
+    subpixel_stages: list[str] = field(default_factory=lambda: ["s2"])
 
     def __post_init__(self) -> None:
         CFNetConfig(max_disparity=self.max_disparity, activation=self.activation)  # validates both
@@ -155,6 +163,10 @@ class TrainConfig:
         if self.schedule_unit not in ("epoch", "step"):
             raise ValueError(f"schedule_unit must be 'epoch' or 'step', got {self.schedule_unit!r}")
         StepSchedule.parse(self.lr, self.lr_schedule)  # validates the string
+        if not (self.subpixel_weight >= 0 and math.isfinite(self.subpixel_weight)):
+            raise ValueError(f"subpixel_weight must be finite and >= 0, got {self.subpixel_weight}")
+        if not self.subpixel_stages or not set(self.subpixel_stages) <= {"s2", "s3"}:
+            raise ValueError(f"subpixel_stages must be a non-empty subset of ['s2', 's3'], got {self.subpixel_stages}")
 
     @property
     def run_dir(self) -> Path:
@@ -383,6 +395,8 @@ class Trainer:
         self._last_ckpt_time = time.monotonic()
         self._stop_signal: int | None = None
         self.metrics_path = self.run_dir / "metrics.jsonl"
+        # the last step's unweighted sub-pixel terms per stage (empty while subpixel_weight is 0)
+        self.last_subpixel: dict[str, float] = {}
 
     # -- construction
 
@@ -468,11 +482,23 @@ class Trainer:
         gt = batch["disparity"].to(self.device, non_blocking=True)  # B×H×W px
         dtype = self.autocast_dtype
         self.optimizer.zero_grad(set_to_none=True)
+        sub_w = self.cfg.subpixel_weight
         with torch.autocast(device_type=self.device.type, dtype=dtype, enabled=dtype is not None):
-            outs = self.net.forward_train(left, right)  # type: ignore[operator]
+            if sub_w > 0:
+                full = self.net.forward_train_with_distributions(left, right)  # type: ignore[operator]
+                outs = full.disparities
+            else:  # the reference path, untouched: nothing extra is returned or computed
+                outs = self.net.forward_train(left, right)  # type: ignore[operator]
         terms = cfnet_loss_terms([o.float() for o in outs], gt, self.cfg.max_disparity)
         weights = torch.tensor(REFERENCE_WEIGHTS, dtype=terms.dtype, device=terms.device)
         loss = (terms * weights).sum()
+        if sub_w > 0:
+            sub: dict[str, torch.Tensor] = {}
+            for stage in self.cfg.subpixel_stages:
+                dist = getattr(full, stage)  # model.cfnet.StageDistribution, B×N×h×w
+                sub[stage] = subpixel_loss(dist.logits, dist.planes, gt, dist.scale, self.cfg.max_disparity)
+            loss = loss + sub_w * torch.stack(list(sub.values())).sum()
+            self.last_subpixel = {s: float(v.detach()) for s, v in sub.items()}
         if not torch.isfinite(loss):
             logger.warning("step %d: non-finite loss %s, step skipped", self.step, float(loss))
             self.optimizer.zero_grad(set_to_none=True)
@@ -585,6 +611,8 @@ class Trainer:
                         "activation": self.activation,
                         "elapsed_s": round(self.elapsed_s, 1),
                     }
+                    if self.last_subpixel:  # beside the nine terms, unweighted, nats
+                        record["subpixel"] = self.last_subpixel
                     self._log(record)
                     logger.info(
                         "step %d/%d loss %.4f (mean of %d) lr %.2e %.3f steps/s %s",

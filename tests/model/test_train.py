@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from model.checkpoint import load_checkpoint, load_into
+from model.preprocess import to_normalized_tensor
 from model.train import StepSchedule, TrainConfig, Trainer, export_weights, find_latest_checkpoint, load_config
 
 TINY = {"type": "synthetic", "length": 1, "height": 64, "width": 128, "max_disparity": 48}
@@ -202,3 +203,104 @@ def test_data_workers_leave_sigterm_to_the_trainer() -> None:
     p.start()
     p.join(120)
     assert p.exitcode == 0 and q.get(timeout=5) == 1
+
+
+def test_subpixel_config_is_validated(tmp_path: Path) -> None:
+    assert _cfg(tmp_path).subpixel_weight == 0.0 and _cfg(tmp_path).subpixel_stages == ["s2"]
+    with pytest.raises(ValueError, match="subpixel_weight"):
+        _cfg(tmp_path, subpixel_weight=-0.1)
+    with pytest.raises(ValueError, match="subpixel_stages"):
+        _cfg(tmp_path, subpixel_stages=["s4"])
+    with pytest.raises(ValueError, match="subpixel_stages"):
+        _cfg(tmp_path, subpixel_stages=[])
+
+
+@pytest.mark.slow
+def test_subpixel_weight_zero_is_the_reference_step_bit_for_bit(tmp_path: Path) -> None:
+    """With the default (weight 0) a Trainer step is the reference loss and its Adam step exactly, and
+    the distributions are never asked for; with a weight, the term is added and logged."""
+    import json
+
+    from model.losses import cfnet_loss, subpixel_loss
+
+    torch.set_num_threads(1)
+    tr = Trainer(_cfg(tmp_path / "a", max_steps=1))
+    batch = next(tr._loader())
+
+    def _no_extra(*args: object) -> None:
+        raise AssertionError("the distributions were computed with subpixel_weight 0")
+
+    tr.net.forward_train_with_distributions = _no_extra  # type: ignore[method-assign,assignment]
+    # the reference step by hand on copies of the same network and optimizer state
+    import copy
+
+    ref_net = copy.deepcopy(tr.net)
+    ref_opt = torch.optim.Adam(ref_net.parameters(), lr=1e-3, betas=(0.9, 0.999), weight_decay=0.0)
+    left = to_normalized_tensor(batch["left"])
+    right = to_normalized_tensor(batch["right"])
+    ref_loss = cfnet_loss(ref_net.forward_train(left, right), batch["disparity"], 64)
+    ref_loss.backward()
+    ref_opt.step()
+    loss, terms = tr.train_step(batch)
+    assert loss == float(ref_loss.detach()) and len(terms) == 9 and tr.last_subpixel == {}
+    for (name, p), q in zip(tr.net.named_parameters(), ref_net.parameters(), strict=True):
+        assert torch.equal(p, q), name
+
+    # weight 0.5 on both stages: loss = reference + 0.5·(s2 + s3), from the same starting weights
+    w = Trainer(_cfg(tmp_path / "b", max_steps=1, subpixel_weight=0.5, subpixel_stages=["s2", "s3"], log_every=1))
+    gt = batch["disparity"]
+    with torch.no_grad():
+        out = copy.deepcopy(w.net).forward_train_with_distributions(left, right)
+        expected_sub = {
+            s: float(subpixel_loss(d.logits, d.planes, gt, d.scale, 64)) for s, d in (("s2", out.s2), ("s3", out.s3))
+        }
+        expected = float(cfnet_loss(out.disparities, gt, 64)) + 0.5 * sum(expected_sub.values())
+    w.fit()
+    assert w.last_subpixel == pytest.approx(expected_sub, rel=1e-5) and all(v > 0 for v in expected_sub.values())
+    record = json.loads((w.run_dir / "metrics.jsonl").read_text().splitlines()[0])
+    assert record["loss"] == pytest.approx(expected, rel=1e-5) and record["subpixel"] == w.last_subpixel
+    assert len(record["terms"]) == 9
+
+
+@pytest.mark.slow
+def test_resume_of_a_checkpoint_without_the_subpixel_keys_is_exact(tmp_path: Path) -> None:
+    """A checkpoint written before the sub-pixel keys existed (the running photo_cpu_r3's), resumed
+    from a recipe without them, continues bit for bit; with the term on, resuming is exact too."""
+    import yaml
+
+    torch.set_num_threads(1)
+    for weight in (0.0, 0.7):
+        run = tmp_path / f"w{weight}"
+        spec = {
+            "name": "tiny",
+            "out_dir": str(run),
+            "train": {**TINY, "length": 50},
+            "augment": None,
+            "max_disparity": 64,
+            "activation": "relu",
+            "max_steps": 3,
+            "num_workers": 0,
+            "num_threads": 1,
+            "checkpoint_every": 2,
+            "checkpoint_minutes": 1e9,
+            "val_every": 1000,
+            "schedule_unit": "step",
+        }
+        if weight:
+            spec["subpixel_weight"] = weight
+        recipe = tmp_path / f"recipe{weight}.yaml"
+        recipe.write_text(yaml.safe_dump(spec))
+        first = Trainer(load_config(recipe))
+        first.fit(max_new_steps=2)
+        step3 = first.train_step(next(first._loader()))[0]
+        ck = find_latest_checkpoint(run)
+        assert ck is not None and ck.name == "checkpoint_000002.ckpt"
+        raw = torch.load(ck, map_location="cpu", weights_only=True)
+        assert raw["trainer"]["config"]["subpixel_weight"] == weight
+        if not weight:  # rewrite it as the code before the keys wrote it
+            for key in ("subpixel_weight", "subpixel_stages"):
+                del raw["trainer"]["config"][key]
+            torch.save(raw, ck)
+        again = Trainer(load_config(recipe), resume="auto")
+        assert again.step == 2
+        assert again.train_step(next(again._loader()))[0] == step3
