@@ -16,9 +16,13 @@ activation: relu
 switch_to_mish_at: null
 batch_size: 2
 lr: 0.0005                   # round two ended at 2.5e-4; a fresh Adam restarts below the reference's 1e-3
-lr_schedule: ""              # set on resume where the session's run will end (docs/training.md)
+lr_schedule: "1500,1900:2"   # halvings put where this session's run should end (set on resume at step 340)
 schedule_unit: step
 max_steps: 20000
+# the final stage's distribution against the two-hot target of the ground truth (docs/training.md,
+# "The sub-pixel distribution loss"): 0.7 gives ~30 % of the final stage's gradient norm
+subpixel_weight: 0.7
+subpixel_stages: [s2]
 
 train:
   type: synthetic
