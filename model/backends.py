@@ -24,6 +24,9 @@ from typing import Any, Literal
 
 import numpy as np
 
+from cfnet_geometry import Padding, crop, padded_size
+from model.maps import StereoMaps
+
 logger = logging.getLogger(__name__)
 
 BackendName = Literal["torch", "onnxruntime", "openvino"]
@@ -73,19 +76,10 @@ class RuntimeConfig:
             raise ValueError(f"num_threads must be >= 1, got {self.num_threads}")
 
 
-@dataclass
-class Maps:
-    """float32 maps at the input's size ((H, W) per pair), the fields of model.predictor.Prediction.
-
-    The 1/4- and 1/8-stage fields are NaN when the model file was exported without them.
-    """
-
-    disparity: np.ndarray
-    uncertainty: np.ndarray
-    disparity_s3: np.ndarray
-    uncertainty_s3: np.ndarray
-    disparity_s4: np.ndarray
-    uncertainty_s4: np.ndarray
+#: float32 maps at the input's size ((H, W) per pair): :class:`model.maps.StereoMaps` of arrays, as
+#: model.predictor.Prediction. The 1/4- and 1/8-stage fields are NaN when the model file was
+#: exported without them.
+Maps = StereoMaps
 
 
 @dataclass(frozen=True)
@@ -190,24 +184,18 @@ def normalize(images: np.ndarray, mean: Sequence[float], std: Sequence[float]) -
     return np.ascontiguousarray((x - m) / s)
 
 
-def padded_size(n: int, multiple: int) -> int:
-    """Smallest multiple of ``multiple`` that is ≥ n."""
-    return -(-n // multiple) * multiple
+def pad_top_right(x: np.ndarray, multiple: int) -> tuple[np.ndarray, Padding]:
+    """Zero-pad B×C×H×W at the top and right to multiples of ``multiple`` (numpy's twin of
+    :func:`model.preprocess.pad_top_right`; the geometry is :mod:`cfnet_geometry`'s)."""
+    pad = Padding.of(int(x.shape[-2]), int(x.shape[-1]), multiple)
+    if pad.top or pad.right:
+        x = np.pad(x, ((0, 0), (0, 0), (pad.top, 0), (0, pad.right)))
+    return x, pad
 
 
-def pad_top_right(x: np.ndarray, multiple: int) -> tuple[np.ndarray, tuple[int, int]]:
-    """Zero-pad B×C×H×W at the top and right to multiples of ``multiple`` → (padded, (top, right))."""
-    h, w = x.shape[-2:]
-    top, right = padded_size(h, multiple) - h, padded_size(w, multiple) - w
-    if top or right:
-        x = np.pad(x, ((0, 0), (0, 0), (top, 0), (0, right)))
-    return x, (top, right)
-
-
-def crop_top_right(x: np.ndarray, pad: tuple[int, int]) -> np.ndarray:
+def crop_top_right(x: np.ndarray, pad: Padding) -> np.ndarray:
     """Undo :func:`pad_top_right` on a …×H×W array."""
-    h, w = x.shape[-2:]
-    return x[..., pad[0] : h, 0 : w - pad[1]]
+    return crop(x, pad)
 
 
 # ------------------------------------------------------------------------ the predictor
@@ -357,7 +345,7 @@ class ExportedPredictor:
         padded = {self.padded_shape(int(x.shape[1]), int(x.shape[2])) for x in lb}
         if len(padded) != 1:
             raise BackendInputError(f"a batch needs one padded shape, got {sorted(padded)}")
-        pads: list[tuple[int, int]] = []
+        pads: list[Padding] = []
         lt, rt = [], []
         for a, b in zip(lb, rb, strict=True):
             la, pad = pad_top_right(normalize(a, self.info.mean, self.info.std), self.info.multiple)

@@ -24,22 +24,13 @@ from model import cost_volume as cv
 from model.config import CFNetConfig
 from model.feature import FeatureExtraction
 from model.layers import Hourglass3d, HourglassUp, Mish, conv3d_pair, output_head
+from model.maps import StereoMaps
 
-
-@dataclass(frozen=True)
-class CFNetOutput:
-    """Eval outputs, each B×H×W float32 at the input resolution, in full-resolution pixels.
-
-    ``uncertainty*`` is the standard deviation of the stage's disparity distribution
-    (sqrt(Σ p·(d − d̂)²)), scaled and resized exactly like the stage's disparity.
-    """
-
-    disparity: torch.Tensor
-    uncertainty: torch.Tensor
-    disparity_s3: torch.Tensor
-    uncertainty_s3: torch.Tensor
-    disparity_s4: torch.Tensor
-    uncertainty_s4: torch.Tensor
+#: Eval outputs, each B×H×W float32 at the input resolution, in full-resolution pixels:
+#: :class:`model.maps.StereoMaps` of tensors (``uncertainty*`` is the standard deviation of the
+#: stage's disparity distribution, sqrt(Σ p·(d − d̂)²), scaled and resized exactly like the
+#: stage's disparity). The name stays for the training API.
+CFNetOutput = StereoMaps
 
 
 @dataclass

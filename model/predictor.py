@@ -35,6 +35,7 @@ from model.checkpoint import load_checkpoint, load_into
 from model.config import Activation, CFNetConfig
 from model.cuda_runner import BatchRunner
 from model.fast import optimize_for_inference
+from model.maps import StereoMaps
 from model.precision import cpu_bf16_native, cpu_isa_summary
 from model.preprocess import MIN_SIDE, crop_top_right, pad_top_right, padded_size, to_normalized_tensor
 
@@ -92,23 +93,9 @@ class PredictorConfig:
             raise ValueError(f"num_threads must be >= 1, got {self.num_threads}")
 
 
-@dataclass
-class Prediction:
-    """float32 maps at the input's size: (H, W) for one pair, (B, H, W) for a batch. Units: px."""
-
-    disparity: np.ndarray
-    uncertainty: np.ndarray
-    disparity_s3: np.ndarray
-    uncertainty_s3: np.ndarray
-    disparity_s4: np.ndarray
-    uncertainty_s4: np.ndarray
-
-    def __getitem__(self, i: int) -> Prediction:
-        """The i-th pair of a batch prediction."""
-        return Prediction(
-            self.disparity[i], self.uncertainty[i], self.disparity_s3[i], self.uncertainty_s3[i],
-            self.disparity_s4[i], self.uncertainty_s4[i],
-        )
+#: float32 maps at the input's size: (H, W) for one pair, (B, H, W) for a batch, px
+#: (:class:`model.maps.StereoMaps` of arrays; ``prediction[i]`` is the i-th pair of a batch).
+Prediction = StereoMaps
 
 
 def _as_batch(x: np.ndarray, name: str) -> np.ndarray:

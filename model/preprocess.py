@@ -3,26 +3,33 @@
 These follow the reference test scripts (ARCHITECTURE.md §10): RGB in [0, 1], ImageNet mean/std,
 then zeros (in the normalised space) added at the top and on the right. Unlike the reference
 we add no padding when a side is already a multiple of 32, and cropping never returns an empty
-map when a pad is 0.
+map when a pad is 0. The geometry (the multiple, the minimum side, the pad and the crop) is
+:mod:`cfnet_geometry`'s, shared with the service and the exported-model backends.
 """
 
 from __future__ import annotations
-
-from dataclasses import dataclass
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
+from cfnet_geometry import MIN_SIDE, Padding, crop, padded_size
+from cfnet_geometry import PAD_MULTIPLE as MULTIPLE
+
+__all__ = [
+    "IMAGENET_MEAN",
+    "IMAGENET_STD",
+    "MIN_SIDE",
+    "MULTIPLE",
+    "Padding",
+    "crop_top_right",
+    "pad_top_right",
+    "padded_size",
+    "to_normalized_tensor",
+]
+
 IMAGENET_MEAN: tuple[float, float, float] = (0.485, 0.456, 0.406)
 IMAGENET_STD: tuple[float, float, float] = (0.229, 0.224, 0.225)
-MULTIPLE = 32
-MIN_SIDE = 64
-
-
-def padded_size(n: int, multiple: int = MULTIPLE) -> int:
-    """Smallest multiple of ``multiple`` that is ≥ n (n itself when already aligned)."""
-    return -(-n // multiple) * multiple
 
 
 def to_normalized_tensor(images: np.ndarray | torch.Tensor, device: torch.device | str = "cpu") -> torch.Tensor:
@@ -51,18 +58,9 @@ def to_normalized_tensor(images: np.ndarray | torch.Tensor, device: torch.device
     return ((x - mean) / std).contiguous()
 
 
-@dataclass(frozen=True)
-class Padding:
-    """Rows added at the top and columns added on the right."""
-
-    top: int
-    right: int
-
-
 def pad_top_right(x: torch.Tensor, multiple: int = MULTIPLE) -> tuple[torch.Tensor, Padding]:
     """Zero-pad B×C×H×W at the top and right to multiples of ``multiple``; no pad when aligned."""
-    h, w = int(x.shape[-2]), int(x.shape[-1])
-    pad = Padding(top=padded_size(h, multiple) - h, right=padded_size(w, multiple) - w)
+    pad = Padding.of(int(x.shape[-2]), int(x.shape[-1]), multiple)
     if pad.top or pad.right:
         x = F.pad(x, (0, pad.right, pad.top, 0), mode="constant", value=0.0)
     return x, pad
@@ -70,5 +68,4 @@ def pad_top_right(x: torch.Tensor, multiple: int = MULTIPLE) -> tuple[torch.Tens
 
 def crop_top_right(x: torch.Tensor, pad: Padding) -> torch.Tensor:
     """Undo :func:`pad_top_right` on a …×H×W tensor (works when either pad is 0)."""
-    h, w = int(x.shape[-2]), int(x.shape[-1])
-    return x[..., pad.top : h, 0 : w - pad.right]
+    return crop(x, pad)
