@@ -10,7 +10,6 @@ TORCH ?= torch==2.13.0
 	python3 -m venv .venv
 	.venv/bin/pip install -q --upgrade pip
 	.venv/bin/pip install -q "$(TORCH)" -e '.[dev]'
-	$(PY) -m service.proto_gen
 	touch $@
 
 install: .venv/.installed  ## set up (idempotent)
@@ -21,14 +20,16 @@ serve: .venv/.installed  ## run the service on its default configuration (shippe
 test: .venv/.installed  ## the whole test suite, as CI runs it
 	OMP_WAIT_POLICY=PASSIVE $(PY) -m pytest -q
 
-lint: .venv/.installed
-	$(PY) -m ruff check model service tests bench deploy
+lint: .venv/.installed  ## ruff, and the committed gRPC stubs against proto/
+	$(PY) -m ruff check model service cfnet_geometry tests bench deploy
+	$(PY) -m service.proto_gen --check
 
 typecheck: .venv/.installed
-	$(PY) -m mypy model service
+	$(PY) -m mypy model service cfnet_geometry
 
-proto: .venv/.installed  ## regenerate the gRPC stubs from proto/
+proto: .venv/.installed  ## regenerate the committed gRPC stubs (service/wire/pb/) from proto/; commit them
 	$(PY) -m service.proto_gen
+
 
 bench: .venv/.installed  ## forward-pass timing table of the README (CPU, 2 threads)
 	$(PY) bench/bench_model.py

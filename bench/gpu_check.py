@@ -62,7 +62,7 @@ GPU_TEST_FILES = (
     "tests/model/test_cuda_runner.py",
     "tests/model/test_export.py",
     "tests/service/test_gpu_metrics.py",
-    "tests/service/test_gpu_worker.py",
+    "tests/service/workers/test_gpu_worker.py",
 )
 MAPS = ("disparity", "uncertainty", "disparity_s3", "uncertainty_s3", "disparity_s4", "uncertainty_s4")
 

@@ -118,8 +118,8 @@ if [ "$DEVICE" != cpu ]; then
   nvidia-smi >>"$LOG" 2>&1 || note "nvidia-smi failed"
 fi
 
-# ---- 3. the gRPC stubs (generated, never committed)
-$PY -m service.proto_gen >>"$LOG" 2>&1 && note "gRPC stubs ready" || note "gRPC stub generation FAILED: gRPC rows will fail"
+# ---- 3. the gRPC stubs (committed in service/wire/pb/: nothing to generate, only to import)
+$PY -c "import service.wire.stubs" >>"$LOG" 2>&1 && note "gRPC stubs ready" || note "gRPC stubs do not import: gRPC rows will fail"
 note "set-up took $(( $(date +%s) - T0 )) s"
 
 # ---- 4. the sections

@@ -31,7 +31,7 @@ RUN apt-get update \
     && rm -rf /var/lib/apt/lists/* \
     && python3 -c 'import sys; assert sys.version_info >= (3, 10), sys.version'
 
-# ---------------------------------------------------------------- build: venv, stubs
+# ---------------------------------------------------------------- build: venv, sources
 FROM base AS build
 # hadolint ignore=DL3008
 RUN apt-get update \
@@ -67,21 +67,20 @@ RUN --mount=type=bind,source=docker/site,target=/site \
     && pip install --require-hashes -r "${LOCK}" \
     && pip check \
     && rm -f /tmp/ca-bundle.pem
-# The gRPC stubs from proto/ by the service's own generator (it needs nothing but the standard
-# library and grpcio-tools), with its stamp, so the image never regenerates them; grpcio-tools
-# (in the lock for this step) then leaves the venv. Before the sources: a code change reuses the
-# venv layer.
+# The gRPC stubs are committed (service/wire/pb/): the build checks them against proto/ with the
+# service's own generator (standard library and grpcio-tools, in the lock for this step only),
+# so an image never carries stubs its proto/ does not give; grpcio-tools then leaves the venv.
 COPY proto/ proto/
 COPY service/__init__.py service/proto_gen.py service/
-COPY service/pb/__init__.py service/pb/
-RUN python -m service.proto_gen --force \
+COPY service/wire/ service/wire/
+RUN python -m service.proto_gen --check \
     && pip uninstall -y grpcio-tools
+COPY cfnet_geometry/ cfnet_geometry/
 COPY model/ model/
 COPY service/ service/
 # The sources are compiled with hash-checked .pyc: the runtime filesystem is read-only, and
 # timestamp-checked caches would go stale with the copy's mtimes.
-RUN python -m service.proto_gen --check \
-    && python -m compileall -q --invalidation-mode unchecked-hash model service
+RUN python -m compileall -q --invalidation-mode unchecked-hash cfnet_geometry model service
 
 # ---------------------------------------------------------------- runtime
 FROM base AS runtime
@@ -91,6 +90,7 @@ RUN groupadd --system --gid 10001 cfnet \
     && chown cfnet:cfnet /weights
 COPY --from=build /opt/venv /opt/venv
 WORKDIR /app
+COPY --from=build /src/cfnet_geometry /app/cfnet_geometry
 COPY --from=build /src/model /app/model
 COPY --from=build /src/service /app/service
 COPY --from=build /src/proto /app/proto

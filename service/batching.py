@@ -24,8 +24,8 @@ from typing import Any
 
 import numpy as np
 
+from cfnet_geometry import padded_shape
 from service.errors import DeadlineExceededError, OverloadedError, ServiceError
-from service.shapes import padded_shape
 
 _ids = itertools.count(1)
 

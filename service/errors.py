@@ -1,6 +1,6 @@
 """The one error hierarchy of the service.
 
-Every error the engine, the codecs or a transport can raise for a request derives from
+Every error the engine, the decoders or a transport can raise for a request derives from
 :class:`ServiceError` and carries its HTTP status, its gRPC status code name and a short
 machine-readable ``code``. Each transport maps them once, at its edge: the HTTP app to
 ``{"error": code, "detail": message}`` with ``status``, the gRPC server to ``context.abort``.

@@ -81,6 +81,17 @@ def validity_mask(uncertainty: np.ndarray, max_uncertainty: float) -> np.ndarray
     return np.asarray(uncertainty <= max_uncertainty)
 
 
+def postprocess(
+    disparity: np.ndarray, uncertainty: np.ndarray, options: InferenceOptions
+) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """``(depth, valid)`` of one pair's maps as ``options`` ask (each None when not asked for)."""
+    valid = None if options.max_uncertainty is None else validity_mask(uncertainty, options.max_uncertainty)
+    depth = None
+    if options.focal_px is not None and options.baseline_m is not None:
+        depth = depth_from_disparity(disparity, options.focal_px, options.baseline_m, valid)
+    return depth, valid
+
+
 def depth_from_disparity(
     disparity: np.ndarray, focal_px: float, baseline_m: float, valid: np.ndarray | None = None
 ) -> np.ndarray:

@@ -1,4 +1,11 @@
-"""Run the front-end: the engine and the HTTP app in one asyncio loop, with a draining SIGTERM.
+"""Run the front-end: the engine, the HTTP app and the gRPC server in one asyncio loop, as one lifecycle.
+
+:class:`Lifecycle` holds the states the process goes through, in this order only:
+``starting`` (workers loading; HTTP listens for health, readiness and metrics) -> ``serving``
+(a worker got ready once: gRPC listens too) -> ``leaving`` (a signal came: readiness off, still
+serving for ``shutdown_delay_s``) -> ``draining`` (new requests refused, admitted ones finish within
+``shutdown_grace_s``) -> ``stopped``. A signal while starting skips ``serving``; a worker that
+cannot start stops the process from any state (exit code 1).
 
 Ports: with ``http_port``/``grpc_port`` 0 each server binds a free port itself (no port is
 picked, released and bound again, which another process could take in between). HTTP listens at
@@ -20,6 +27,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import enum
 import json
 import logging
 import os
@@ -33,10 +41,11 @@ from typing import Any
 import uvicorn
 
 from service.engine import Engine
-from service.http_app import create_app
+from service.grpc import GrpcFrontEnd
+from service.http import create_app
 from service.metrics import Metrics
 from service.settings import Settings
-from service.worker import DEFAULT_PREDICTOR
+from service.workers.spec import DEFAULT_PREDICTOR
 
 logger = logging.getLogger(__name__)
 
@@ -113,127 +122,153 @@ class DrainingServer(uvicorn.Server):
         super().handle_exit(signal.SIGTERM, None)
 
 
+class State(enum.Enum):
+    """The process's lifecycle (see the module docstring); it only moves forward."""
+
+    STARTING = "starting"
+    SERVING = "serving"
+    LEAVING = "leaving"
+    DRAINING = "draining"
+    STOPPED = "stopped"
+
+
+class Lifecycle:
+    """The engine, the HTTP and the gRPC servers of one process, from start to exit code.
+
+    Build it inside the running event loop, then ``await lifecycle.run()``.
+    ``predictor_module`` names the workers' predictor (tests run a numpy fake).
+    """
+
+    def __init__(self, settings: Settings, *, predictor_module: str = DEFAULT_PREDICTOR) -> None:
+        self.settings = settings
+        self.state = State.STARTING
+        self.exit_code = 0
+        self.metrics = Metrics()
+        self._loop = asyncio.get_running_loop()
+        self.engine = Engine(settings, self.metrics, on_fatal=self._on_fatal, predictor_module=predictor_module)
+        self.grpc = GrpcFrontEnd(self.engine, self.metrics, settings)
+        config = uvicorn.Config(
+            create_app(self.engine, self.metrics, settings),
+            host=settings.host,
+            port=settings.http_port,
+            log_config=None,
+            access_log=False,
+            lifespan="on",
+            timeout_graceful_shutdown=int(settings.shutdown_grace_s),
+            server_header=False,
+        )
+        self.http = DrainingServer(config, on_signal=self._on_signal, on_listening=self._on_http_listening)
+        self._http_port: int | None = None
+        self._grpc_starting: asyncio.Task[None] | None = None
+        self._grpc_started = False
+        self._delayed_drain: asyncio.TimerHandle | None = None
+        self._wrote_port_file = False
+
+    def _move(self, state: State) -> None:
+        logger.info("lifecycle: %s -> %s", self.state.value, state.value)
+        self.state = state
+
+    # ------------------------------------------------------------------ run
+
+    async def run(self) -> int:
+        """Serve until a signal's drain (or a fatal error) ends it; returns the process's exit code."""
+        self.engine.add_listener(self._on_engine_change)
+        await self.engine.start()
+        try:
+            await self.http.serve()
+        finally:
+            try:
+                if self._grpc_starting is not None:
+                    await self._grpc_starting
+                if self.state is not State.DRAINING:  # a fatal error: the drain of the shutdown below
+                    self._move(State.DRAINING)
+                if self._grpc_started:
+                    await self.grpc.stop()
+                await self.engine.shutdown()
+            finally:
+                # Last: while it drains, the process still listens on what the file says.
+                if self._wrote_port_file and self.settings.port_file is not None:
+                    _remove_port_file(self.settings.port_file)
+                self._move(State.STOPPED)
+        return self.exit_code
+
+    def _stop_with(self, code: int, message: str) -> None:
+        logger.critical("stopping: %s", message)
+        self.exit_code = code
+        self.http.should_exit = True
+
+    def _on_fatal(self, message: str) -> None:
+        self._stop_with(EXIT_WORKER_FAILED, message)
+
+    # ------------------------------------------------------------------ starting -> serving
+
+    def _on_engine_change(self) -> None:
+        if self._grpc_starting is None and self.engine.ready:
+            self._grpc_starting = self._loop.create_task(self._start_grpc(), name="cfnet-grpc-start")
+
+    async def _start_grpc(self) -> None:
+        try:
+            self.grpc.bind()
+            await self.grpc.start()
+        except Exception as exc:
+            self._stop_with(EXIT_GRPC_FAILED, f"the gRPC server cannot start: {exc}")
+            return
+        self._grpc_started = True
+        if self.state is State.STARTING:
+            self._move(State.SERVING)
+        self._report_ports()
+
+    def _on_http_listening(self, http_sockets: Sequence[socket.socket]) -> None:
+        # With a host of several addresses (and port 0) each may get its own port: report the first.
+        self._http_port = int(http_sockets[0].getsockname()[1]) if http_sockets else self.settings.http_port
+        logger.info("HTTP listening on %s:%d; gRPC listens once a worker is ready", self.settings.host, self._http_port)
+        self._report_ports()
+
+    def _report_ports(self) -> None:
+        """Once both listen: the log line and the port file."""
+        s = self.settings
+        if self._http_port is None or not self._grpc_started:
+            return
+        logger.info("listening: HTTP %s:%d, gRPC %s:%d", s.host, self._http_port, s.host, self.grpc.port)
+        if s.port_file is None:
+            return
+        ports = {"pid": os.getpid(), "host": s.host, "http_port": self._http_port, "grpc_port": self.grpc.port}
+        try:
+            write_port_file(s.port_file, ports)
+            self._wrote_port_file = True
+        except OSError as exc:
+            self._stop_with(EXIT_PORT_FILE_FAILED, f"cannot write the port file {s.port_file}: {exc}")
+
+    # ------------------------------------------------------------------ leaving -> draining
+
+    def _on_signal(self, sig: int) -> None:
+        if self._delayed_drain is None and self.settings.shutdown_delay_s > 0:
+            self._move(State.LEAVING)
+            self.engine.begin_leave()
+            logger.info("readiness off; draining in %.1f s", self.settings.shutdown_delay_s)
+            self._delayed_drain = self._loop.call_later(self.settings.shutdown_delay_s, self._drain)
+            return
+        if self._delayed_drain is not None:
+            self._delayed_drain.cancel()
+        # The drain (readiness off, admission refused) runs one loop iteration after the signal's
+        # handler: a request whose headers uvicorn parsed before the signal (a task created, its
+        # first step queued) or a gRPC call that arrived before it then takes its admission first,
+        # so every request the server had begun to receive finishes.
+        self._loop.call_soon(self._drain)
+
+    def _drain(self) -> None:
+        if self.state is State.DRAINING:
+            return
+        self._move(State.DRAINING)
+        self.engine.begin_drain()
+        if self._grpc_started:
+            self.grpc.begin_shutdown()
+        self.http.stop_serving()
+
+
 async def serve(settings: Settings, *, predictor_module: str = DEFAULT_PREDICTOR) -> int:
     """Start the workers, the HTTP and the gRPC servers; return the process exit code when stopped.
 
     ``predictor_module`` names the workers' predictor (tests run a numpy fake).
     """
-    # Imported here, not at module level: it generates the gRPC stubs from proto/ when they are
-    # missing or stale (a fresh clone), which belongs to the start of the server.
-    from service.grpc_server import GrpcFrontEnd
-
-    metrics = Metrics()
-    exit_code = 0
-    server: DrainingServer | None = None
-
-    def stop_with(code: int, message: str) -> None:
-        nonlocal exit_code
-        logger.critical("stopping: %s", message)
-        exit_code = code
-        if server is not None:
-            server.should_exit = True
-
-    def on_fatal(message: str) -> None:
-        stop_with(EXIT_WORKER_FAILED, message)
-
-    engine = Engine(settings, metrics, on_fatal=on_fatal, predictor_module=predictor_module)
-    app = create_app(engine, metrics, settings)
-    grpc_front = GrpcFrontEnd(engine, metrics, settings)
-    grpc_started = False
-    config = uvicorn.Config(
-        app,
-        host=settings.host,
-        port=settings.http_port,
-        log_config=None,
-        access_log=False,
-        lifespan="on",
-        timeout_graceful_shutdown=int(settings.shutdown_grace_s),
-        server_header=False,
-    )
-    loop = asyncio.get_running_loop()
-
-    delayed_drain: asyncio.TimerHandle | None = None
-
-    def drain() -> None:
-        logger.info("draining")
-        engine.begin_drain()
-        if grpc_started:
-            grpc_front.begin_shutdown()
-        assert server is not None
-        server.stop_serving()
-
-    def on_signal(sig: int) -> None:
-        nonlocal delayed_drain
-        if delayed_drain is None and settings.shutdown_delay_s > 0:
-            engine.begin_leave()
-            logger.info("readiness off; draining in %.1f s", settings.shutdown_delay_s)
-            delayed_drain = loop.call_later(settings.shutdown_delay_s, drain)
-            return
-        if delayed_drain is not None:
-            delayed_drain.cancel()
-        # The drain (readiness off, admission refused) runs one loop iteration after the signal's
-        # handler: a request whose headers uvicorn parsed before the signal (a task created, its
-        # first step queued) or a gRPC call that arrived before it then takes its admission first,
-        # so every request the server had begun to receive finishes.
-        loop.call_soon(drain)
-
-    wrote_port_file = False
-    http_port: int | None = None
-
-    def report_ports() -> None:
-        """Once both listen: the log line and the port file."""
-        nonlocal wrote_port_file
-        if http_port is None or not grpc_started:
-            return
-        logger.info("listening: HTTP %s:%d, gRPC %s:%d", settings.host, http_port, settings.host, grpc_front.port)
-        if settings.port_file is None:
-            return
-        ports = {"pid": os.getpid(), "host": settings.host, "http_port": http_port, "grpc_port": grpc_front.port}
-        try:
-            write_port_file(settings.port_file, ports)
-            wrote_port_file = True
-        except OSError as exc:
-            stop_with(EXIT_PORT_FILE_FAILED, f"cannot write the port file {settings.port_file}: {exc}")
-
-    def on_listening(http_sockets: Sequence[socket.socket]) -> None:
-        nonlocal http_port
-        # With a host of several addresses (and port 0) each may get its own port: report the first.
-        http_port = int(http_sockets[0].getsockname()[1]) if http_sockets else settings.http_port
-        logger.info("HTTP listening on %s:%d; gRPC listens once a worker is ready", settings.host, http_port)
-        report_ports()
-
-    grpc_starting: asyncio.Task[None] | None = None
-
-    async def start_grpc() -> None:
-        nonlocal grpc_started
-        try:
-            grpc_front.bind()
-            await grpc_front.start()
-        except Exception as exc:
-            stop_with(EXIT_GRPC_FAILED, f"the gRPC server cannot start: {exc}")
-            return
-        grpc_started = True
-        report_ports()
-
-    def on_engine_change() -> None:
-        nonlocal grpc_starting
-        if grpc_starting is None and engine.ready:
-            grpc_starting = loop.create_task(start_grpc(), name="cfnet-grpc-start")
-
-    server = DrainingServer(config, on_signal=on_signal, on_listening=on_listening)
-    engine.add_listener(on_engine_change)
-    await engine.start()
-    try:
-        await server.serve()
-    finally:
-        try:
-            if grpc_starting is not None:
-                await grpc_starting
-            if grpc_started:
-                await grpc_front.stop()
-            await engine.shutdown()
-        finally:
-            # Last: while it drains, the process still listens on what the file says.
-            if wrote_port_file and settings.port_file is not None:
-                _remove_port_file(settings.port_file)
-    return exit_code
+    return await Lifecycle(settings, predictor_module=predictor_module).run()

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from service import codecs
 from service.client.types import StereoResult
+from service.wire import encoders
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".pgm")
 #: ``NAME_left.png`` / ``NAME-right.jpg`` / ``NAME.left.ppm`` (case-insensitive).
@@ -90,15 +90,15 @@ def write_outputs(
     written = []
     if "kitti" in formats:
         path = out_dir / f"{name}_disparity.png"
-        path.write_bytes(codecs.encode_png16(codecs.kitti_png_values(result.disparity, result.valid)))
+        path.write_bytes(encoders.encode_png16(encoders.kitti_png_values(result.disparity, result.valid)))
         written.append(path)
     if "npz" in formats:
         path = out_dir / f"{name}.npz"
-        path.write_bytes(codecs.encode_npz(result.arrays()))
+        path.write_bytes(encoders.encode_npz(result.arrays()))
         written.append(path)
     if "preview" in formats and left is not None:
         path = out_dir / f"{name}_preview.png"
         weights = str(result.metadata.get("weights_id") or "") or None
-        path.write_bytes(codecs.encode_preview(rgb_of(left), result.disparity, result.uncertainty, weights))
+        path.write_bytes(encoders.encode_preview(rgb_of(left), result.disparity, result.uncertainty, weights))
         written.append(path)
     return written

@@ -18,8 +18,8 @@ import grpc
 
 from service.client.tls import TlsConfig, client_certificate_error, handshake_error
 from service.client.types import Frame, StereoClientError, StereoResult
-from service.grpc_messages import image_message, map_array, mask_array
-from service.stubs import SERVICE_NAME, pb
+from service.wire.messages import image_message, map_array, mask_array
+from service.wire.stubs import SERVICE_NAME, pb
 
 DEFAULT_MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 #: Attempts of a unary call on UNAVAILABLE (gRPC caps a retry policy at 5).

@@ -164,12 +164,16 @@ def test_the_validators_reject_what_the_api_server_would() -> None:
 
 
 def _app_routes() -> dict[str, set[str]]:
-    from service.http_app import create_app
+    from service.http import create_app
     from service.metrics import Metrics
-    from tests.service.test_http_app import FakeEngine
+    from tests.service.fakes import FakeEngine
 
     app = create_app(FakeEngine(), Metrics(), Settings(allow_random_weights=True))  # type: ignore[arg-type]
-    return {str(getattr(r, "path", "")): set(getattr(r, "methods", set()) or set()) for r in app.routes}
+    # the app's own routes (docs, openapi.json) and the API's, as its OpenAPI document lists them
+    # (they sit on an included APIRouter)
+    routes = {str(getattr(r, "path", "")): set(getattr(r, "methods", set()) or set()) for r in app.routes}
+    routes.update({path: {method.upper() for method in ops} for path, ops in app.openapi()["paths"].items()})
+    return routes
 
 
 @pytest.mark.parametrize("overlay", OVERLAYS)
@@ -198,9 +202,9 @@ def test_readiness_probe_answers_follow_the_engine() -> None:
     /healthz 200 regardless (so liveness never kills a pod that drains or warms up)."""
     from fastapi.testclient import TestClient
 
-    from service.http_app import create_app
+    from service.http import create_app
     from service.metrics import Metrics
-    from tests.service.test_http_app import FakeEngine
+    from tests.service.fakes import FakeEngine
 
     c = container(rendered("gpu"))
     ready_path, live_path = c["readinessProbe"]["httpGet"]["path"], c["livenessProbe"]["httpGet"]["path"]
@@ -562,7 +566,7 @@ def test_ingress_mirrors_the_nginx_edge() -> None:
     assert "/metrics" not in http_paths, "per-pod metrics are for Prometheus only (nginx answers 404)"
     assert all(s == {"name": "cfnet", "port": {"name": "http"}} for s in http_paths.values())
     assert all(s == {"name": "cfnet-grpc", "port": {"name": "grpc"}} for s in grpc_paths.values())
-    from service.stubs import SERVICE_NAME
+    from service.wire.stubs import SERVICE_NAME
 
     assert f"/{SERVICE_NAME}" in grpc_paths and "/grpc.health.v1.Health" in grpc_paths
     for ingress in (http, grpc_ing):
@@ -581,7 +585,7 @@ def test_readiness_goes_false_on_sigterm_while_accepted_requests_finish(tmp_path
     ready_path = c["readinessProbe"]["httpGet"]["path"]
     server = ServiceProcess(
         tmp_path / "service.log",
-        argv=("-m", "tests.service.fake_server"),
+        argv=("-m", "tests.service.fakes.server"),
         fake_delay_s="4",
         warmup_height="64",
         warmup_width="64",

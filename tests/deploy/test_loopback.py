@@ -36,7 +36,7 @@ NGINX = shutil.which("nginx") or ("/usr/sbin/nginx" if os.access("/usr/sbin/ngin
 PROMETHEUS = shutil.which("prometheus")
 PROMTOOL = shutil.which("promtool")
 OPENSSL = shutil.which("openssl")
-HAS_GRPC = importlib.util.find_spec("service.grpc_server") is not None
+HAS_GRPC = importlib.util.find_spec("service.grpc.server") is not None
 
 pytestmark = [
     pytest.mark.slow,
@@ -45,7 +45,7 @@ pytestmark = [
         reason="needs Debian's nginx and prometheus (promtool) and openssl: deploy/ci_checks.sh installs them",
     ),
 ]
-needs_grpc = pytest.mark.skipif(not HAS_GRPC, reason="the gRPC front-end (service/grpc_server.py) is not there yet")
+needs_grpc = pytest.mark.skipif(not HAS_GRPC, reason="the gRPC front-end (service/grpc/) is not there yet")
 
 HEIGHT, WIDTH = 64, 128
 DISPARITY = "POST /disparity"
@@ -331,7 +331,8 @@ def test_grpc_through_nginx_unary_and_streaming(
     stack: Stack, pair: tuple[np.ndarray, np.ndarray], reference: dict[str, np.ndarray]
 ) -> None:
     from service.pb.cfnet.v1 import stereo_depth_pb2_grpc as pb_grpc
-    from service.stubs import pb
+
+    from service.wire.stubs import pb
 
     before = [_disparity_count(s, "grpc", "Predict", "OK") for s in stack.services]
     with stack.grpc_channel() as channel:
@@ -406,9 +407,9 @@ def test_mutual_tls_admits_the_robot_and_refuses_the_rest(
     if not HAS_GRPC:
         return
     import grpc
-
     from service.pb.cfnet.v1 import stereo_depth_pb2_grpc as pb_grpc
-    from service.stubs import pb
+
+    from service.wire.stubs import pb
 
     with stack.grpc_channel("robot-001") as channel:
         reply = pb_grpc.StereoDepthServiceStub(channel).Predict(
@@ -574,7 +575,8 @@ def test_requests_keep_succeeding_when_an_instance_stops(
     assert _disparity_count(survivor, "http", DISPARITY, "200") - before == 4
     if HAS_GRPC:
         from service.pb.cfnet.v1 import stereo_depth_pb2_grpc as pb_grpc
-        from service.stubs import pb
+
+        from service.wire.stubs import pb
 
         with stack.grpc_channel() as channel:
             stub = pb_grpc.StereoDepthServiceStub(channel)

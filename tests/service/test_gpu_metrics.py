@@ -10,8 +10,8 @@ import pytest
 
 from service.gpu_metrics import NvmlCollector
 from service.metrics import Metrics
-from tests.service import fake_device_predictor
-from tests.service.fake_device_predictor import GIB, FakeNvml, gpu_samples
+from tests.service.fakes import device_predictor as fake_device_predictor
+from tests.service.fakes.device_predictor import GIB, FakeNvml, gpu_samples
 from tests.service.helpers import metric
 
 # ----------------------------------------------------------------------------- the collector

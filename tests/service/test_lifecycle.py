@@ -20,11 +20,11 @@ import httpx
 import numpy as np
 import pytest
 
-from service.grpc_messages import image_message
 from service.server import write_port_file
-from service.stubs import SERVICE_NAME, pb
+from service.wire.messages import image_message
+from service.wire.stubs import SERVICE_NAME, pb
+from tests.service.fakes import FAKE_SERVER, fake_server, pair, ran
 from tests.service.helpers import BASE_ENV, REPO, ServiceProcess, encode, load_npz, metric, pair_files
-from tests.service.test_grpc_behaviour import FAKE_SERVER, fake_server, pair, ran
 
 DRAINING_LOG = "draining: refusing new requests"
 

@@ -1,4 +1,4 @@
-"""Unit tests of the torch-free pieces: codecs, options, settings, the batch queue, shm layout."""
+"""Unit tests of the torch-free pieces: upload decoding, options, settings, the batch queue, shm layout."""
 
 from __future__ import annotations
 
@@ -14,7 +14,8 @@ import pytest
 from PIL import Image
 from pydantic import ValidationError
 
-from service import codecs
+from cfnet_geometry import padded_shape
+from service import uploads
 from service.batching import QueuedRequest, ShapeBatchQueue
 from service.errors import (
     BadImageError,
@@ -28,8 +29,7 @@ from service.errors import (
 )
 from service.options import InferenceOptions, depth_from_disparity, resolve_deadline, validity_mask
 from service.settings import Settings, load_settings
-from service.shapes import padded_shape
-from service.shm import BatchLayout, ShmSlot, image_view, map_view
+from service.workers.shm import BatchLayout, ShmSlot, image_view, map_view
 from tests.service.helpers import encode, random_pair
 
 
@@ -48,13 +48,13 @@ def png_header_only(width: int, height: int, bit_depth: int = 8, color_type: int
     )
 
 
-# ----------------------------------------------------------------------------- codecs
+# ----------------------------------------------------------------------------- upload decoding
 
 
 @pytest.mark.parametrize("fmt", ["PNG", "PPM"])
 def test_lossless_formats_round_trip(fmt: str) -> None:
     left, _ = random_pair(70, 90, seed=1)
-    out = codecs.decode_image(encode(left, fmt), "left", 10**6)
+    out = uploads.decode_image(encode(left, fmt), "left", 10**6)
     assert out.dtype == np.uint8 and out.shape == (70, 90, 3)
     np.testing.assert_array_equal(out, left)
 
@@ -62,41 +62,41 @@ def test_lossless_formats_round_trip(fmt: str) -> None:
 def test_jpeg_decodes_like_pillow() -> None:
     left, _ = random_pair(64, 96, seed=2)
     jpeg = encode(left, "JPEG", quality=95)
-    out = codecs.decode_image(jpeg, "left", 10**6)
+    out = uploads.decode_image(jpeg, "left", 10**6)
     assert out.shape == (64, 96, 3)
     np.testing.assert_array_equal(out, np.asarray(Image.open(io.BytesIO(jpeg)).convert("RGB")))
 
 
 def test_gray_8_and_16_bit_become_replicated_rgb() -> None:
     gray = np.arange(64 * 80, dtype=np.uint32).reshape(64, 80) % 256
-    out8 = codecs.decode_image(encode(gray.astype(np.uint8), "PNG"), "left", 10**6)
+    out8 = uploads.decode_image(encode(gray.astype(np.uint8), "PNG"), "left", 10**6)
     assert out8.shape == (64, 80, 3)
     for c in range(3):
         np.testing.assert_array_equal(out8[..., c], gray)
     wide = (gray * 257).astype(np.uint16)  # 16-bit gray PNG; the high byte is the 8-bit value
-    out16 = codecs.decode_image(encode(wide, "PNG"), "left", 10**6)
+    out16 = uploads.decode_image(encode(wide, "PNG"), "left", 10**6)
     np.testing.assert_array_equal(out16[..., 1], gray)
     pgm16 = b"P5\n80 64\n65535\n" + wide.astype(">u2").tobytes()
-    np.testing.assert_array_equal(codecs.decode_image(pgm16, "left", 10**6)[..., 2], gray)
+    np.testing.assert_array_equal(uploads.decode_image(pgm16, "left", 10**6)[..., 2], gray)
 
 
 def test_decode_errors() -> None:
     left, right = random_pair(64, 128, seed=3)
     png = encode(left)
     with pytest.raises(BadImageError, match="not an image"):
-        codecs.decode_pair(b"hello world", png, 10**6)
+        uploads.decode_pair(b"hello world", png, 10**6)
     with pytest.raises(BadImageError, match="truncated"):
-        codecs.decode_pair(png[: len(png) // 2], png, 10**6)
+        uploads.decode_pair(png[: len(png) // 2], png, 10**6)
     with pytest.raises(ImageSizeMismatchError, match=r"128x64.*160x64"):
-        codecs.decode_pair(png, encode(random_pair(64, 160, seed=3)[1]), 10**6)
+        uploads.decode_pair(png, encode(random_pair(64, 160, seed=3)[1]), 10**6)
     with pytest.raises(ImageTooSmallError, match="smaller than 64"):
-        codecs.decode_pair(encode(left[:32]), encode(right[:32]), 10**6)
+        uploads.decode_pair(encode(left[:32]), encode(right[:32]), 10**6)
     gif = io.BytesIO()
     Image.fromarray(left).save(gif, format="GIF")
     with pytest.raises(UnsupportedFormatError, match="GIF"):
-        codecs.decode_pair(gif.getvalue(), png, 10**6)
+        uploads.decode_pair(gif.getvalue(), png, 10**6)
     with pytest.raises(PayloadTooLargeError, match="exceeds the limit of 5000"):
-        codecs.decode_pair(png, png, 5000)
+        uploads.decode_pair(png, png, 5000)
 
 
 def test_bomb_is_refused_from_the_header() -> None:
@@ -105,50 +105,8 @@ def test_bomb_is_refused_from_the_header() -> None:
         bomb = png_header_only(side, side)
         assert len(bomb) < 200
         with pytest.raises(PayloadTooLargeError, match=match):
-            codecs.decode_pair(bomb, bomb, 4_000_000)
+            uploads.decode_pair(bomb, bomb, 4_000_000)
     assert time.perf_counter() - t0 < 0.5
-
-
-def test_kitti_png_and_preview() -> None:
-    d = np.array([[0.0, 1.0, 10.5], [-2.0, np.nan, 300.0]], dtype=np.float32)
-    values = codecs.kitti_png_values(d, valid=np.array([[True, True, False], [True, True, True]]))
-    assert values.dtype == np.uint16
-    np.testing.assert_array_equal(values, [[0, 256, 0], [0, 0, 65535]])
-    decoded = np.asarray(Image.open(io.BytesIO(codecs.encode_png16(values))))
-    np.testing.assert_array_equal(decoded, values)
-    left, _ = random_pair(64, 96, seed=4)
-    preview = Image.open(io.BytesIO(codecs.encode_preview(left, np.random.rand(64, 96), np.random.rand(64, 96))))
-    assert preview.size[0] == 3 * 96 and preview.size[1] > 64 and preview.mode == "RGB"
-
-
-def test_preview_has_colour_bars_in_pixels_and_the_weights_id() -> None:
-    h, w = 120, 400
-    left = np.full((h, w, 3), 128, np.uint8)
-    disparity = np.tile(np.linspace(0, 40, w, dtype=np.float32), (h, 1))  # a ramp 0..40 px
-    uncertainty = np.full((h, w), 2.0, np.float32)
-    with_id = np.asarray(Image.open(io.BytesIO(codecs.encode_preview(left, disparity, uncertainty, "abc123def456"))))
-    without = np.asarray(Image.open(io.BytesIO(codecs.encode_preview(left, disparity, uncertainty))))
-    assert with_id.shape[0] > h and with_id.shape[1] == 3 * w
-    maps, footer = with_id[:h], with_id[h:]
-    np.testing.assert_array_equal(maps[:, :w], left)  # the left image, untouched
-    # the disparity panel's colours run along the ramp, as the bar under it does, from 0 to its top
-    bar_rows = [r for r in range(footer.shape[0]) if (footer[r, w + 10 : 2 * w - 10].std(axis=0) > 20).mean() > 0.5]
-    assert bar_rows, "no colour bar under the disparity"
-    bar = footer[bar_rows[len(bar_rows) // 2], w : 2 * w].astype(int)
-    ramp = maps[h // 2, w : 2 * w].astype(int)
-    # the 99th-percentile top: 0 px maps to the bar's first colour, the ramp's top end to its last
-    assert np.abs(ramp[0] - bar[bar.sum(1) < 3 * 250][0]).max() < 40
-    assert np.abs(ramp[-1] - bar[bar.sum(1) < 3 * 250][-1]).max() < 40
-    # the weights id is drawn under the left image only when given; text is dark on white
-    left_footer_with = (with_id[h:, :w] < 100).any(-1).sum()
-    left_footer_without = (without[h:, :w] < 100).any(-1).sum()
-    assert left_footer_with > left_footer_without > 0
-    assert codecs._ticks(40.0) == [0.0, 10.0, 20.0, 30.0, 40.0] and codecs._ticks(2.3) == [0.0, 1.0, 2.0]
-
-
-def test_json_array_round_trip() -> None:
-    a = np.random.default_rng(0).standard_normal((5, 7)).astype(np.float32)
-    np.testing.assert_array_equal(codecs.array_from_json(codecs.array_to_json(a)), a)
 
 
 # ----------------------------------------------------------------------------- options

@@ -240,7 +240,7 @@ class Stack:
         """
         from service.client import Frame
         from service.client.grpc_client import frame_message, result_from_message
-        from service.stubs import pb
+        from service.wire.stubs import pb
 
         frames = [Frame(left, right, frame_id=str(i)) for i in range(3)]
         requests = {

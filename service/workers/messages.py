@@ -1,0 +1,158 @@
+"""The messages of the pipe between the front-end and a worker process (typed, small, picklable).
+
+Images and maps never travel here: they are in shared memory (:mod:`service.workers.shm`), and a
+:class:`RunBatch` carries only the slot's name and the :class:`~service.workers.shm.BatchLayout`.
+
+* worker -> front-end: :class:`Loaded` (with the :class:`LoadedModel`), :class:`Ready`,
+  :class:`Fatal`, then per batch :class:`BatchDone` or :class:`BatchFailed`;
+* front-end -> worker: :class:`RunBatch`, :class:`Stop`.
+
+A CUDA worker reports its GPU (:class:`GpuDevice`, so the front-end finds it in NVML) when loaded
+and its allocator's bytes (:class:`GpuMemory`) when ready and with every batch; a CPU worker
+reports neither.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any, Literal
+
+from service.workers.shm import BatchLayout
+
+
+@dataclass(frozen=True)
+class GpuDevice:
+    """A CUDA device's identity (``model.predictor.Predictor.device_info()``)."""
+
+    name: str | None = None
+    uuid: str | None = None
+    pci_bus_id: str | None = None
+    total_memory_bytes: int | None = None
+
+    @classmethod
+    def from_report(cls, report: Mapping[str, Any]) -> GpuDevice | None:
+        """The predictor's ``device_info()`` dict; None when it is empty (a CPU)."""
+        if not report:
+            return None
+        total = report.get("total_memory_bytes")
+        return cls(
+            name=report.get("name"),
+            uuid=report.get("uuid"),
+            pci_bus_id=report.get("pci_bus_id"),
+            total_memory_bytes=None if total is None else int(total),
+        )
+
+    def identity(self) -> dict[str, str]:
+        """What NVML looks a device up by (``uuid`` and/or ``pci_bus_id``), for the GPU gauges."""
+        return {k: v for k, v in (("uuid", self.uuid), ("pci_bus_id", self.pci_bus_id)) if v}
+
+
+@dataclass(frozen=True)
+class GpuMemory:
+    """The worker's CUDA allocator, bytes (``model.predictor.Predictor.memory_stats()``)."""
+
+    allocated_bytes: int
+    peak_allocated_bytes: int
+    reserved_bytes: int
+
+    @classmethod
+    def from_report(cls, report: Mapping[str, Any] | None) -> GpuMemory | None:
+        """The predictor's ``memory_stats()`` dict; None for None or {} (a CPU)."""
+        if not report:
+            return None
+        return cls(
+            allocated_bytes=int(report.get("allocated_bytes", 0)),
+            peak_allocated_bytes=int(report.get("peak_allocated_bytes", 0)),
+            reserved_bytes=int(report.get("reserved_bytes", 0)),
+        )
+
+
+@dataclass(frozen=True)
+class LoadedModel:
+    """What a worker reports once it has built its predictor: the model it runs, and where."""
+
+    weights_id: str
+    random_weights: bool
+    device: str
+    max_disparity: int | None
+    activation: str | None
+    #: the precision that runs (a CPU without native bf16 falls back to fp32) and why
+    precision: str
+    precision_note: str | None
+    backend: str
+    pid: int
+    threads: int
+    load_s: float
+    gpu: GpuDevice | None = None
+
+
+# ----------------------------------------------------------------------------- worker -> front-end
+
+
+@dataclass(frozen=True)
+class Loaded:
+    """The predictor is built (the warm-up pass comes next)."""
+
+    model: LoadedModel
+
+
+@dataclass(frozen=True)
+class Ready:
+    """The warm-up pass ran: the worker takes batches from now on."""
+
+    warmup_s: float
+    gpu_memory: GpuMemory | None = None
+
+
+@dataclass(frozen=True)
+class Fatal:
+    """The predictor cannot be built; the worker exits with ``EXIT_FATAL`` and is not restarted."""
+
+    message: str
+
+
+@dataclass(frozen=True)
+class BatchDone:
+    """A batch's maps are in its shared-memory slot."""
+
+    batch_id: int
+    #: the batch's forward time (its own share when two batches overlapped), s
+    predict_s: float
+    #: the worker's reads and writes of the slot, s
+    worker_io_s: float
+    gpu_memory: GpuMemory | None = None
+
+
+@dataclass(frozen=True)
+class BatchFailed:
+    """A batch the predictor refused (``input``: a ValueError) or failed on (``runtime``)."""
+
+    batch_id: int
+    kind: Literal["input", "runtime"]
+    message: str
+
+
+WorkerMessage = Loaded | Ready | Fatal | BatchDone | BatchFailed
+
+
+# ----------------------------------------------------------------------------- front-end -> worker
+
+
+@dataclass(frozen=True)
+class RunBatch:
+    """Run the pairs laid out in slot ``slot_name``; ``live_slots`` are the slots that still exist
+    (the worker unmaps any other it has attached)."""
+
+    batch_id: int
+    slot_name: str
+    layout: BatchLayout
+    live_slots: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class Stop:
+    """Finish the batches in hand, then exit."""
+
+
+FrontEndMessage = RunBatch | Stop
