@@ -2,7 +2,7 @@
 PY ?= .venv/bin/python
 TORCH ?= torch==2.13.0
 
-.PHONY: install serve test lint typecheck bench bench-service gpu-check proto deploy-check image image-gpu lock stack-test clean
+.PHONY: install serve test lint typecheck bench bench-service gpu-check proto architecture deploy-check image image-gpu lock stack-test clean
 
 # A fresh virtual environment with the CPU build of torch (pinned for development and CI) and every
 # extra. A GPU host installs its CUDA build of torch first and runs `make install TORCH=torch`.
@@ -20,9 +20,11 @@ serve: .venv/.installed  ## run the service on its default configuration (shippe
 test: .venv/.installed  ## the whole test suite, as CI runs it
 	OMP_WAIT_POLICY=PASSIVE $(PY) -m pytest -q
 
-lint: .venv/.installed  ## ruff, and the committed gRPC stubs against proto/
-	$(PY) -m ruff check model service cfnet_geometry tests bench deploy
+lint: .venv/.installed  ## ruff, the committed gRPC stubs against proto/, the import contracts, the architecture picture
+	$(PY) -m ruff check model service cfnet_geometry tests bench deploy tools
 	$(PY) -m service.proto_gen --check
+	$(dir $(PY))lint-imports
+	$(PY) tools/import_graph.py --check
 
 typecheck: .venv/.installed
 	$(PY) -m mypy model service cfnet_geometry
@@ -30,6 +32,8 @@ typecheck: .venv/.installed
 proto: .venv/.installed  ## regenerate the committed gRPC stubs (service/wire/pb/) from proto/; commit them
 	$(PY) -m service.proto_gen
 
+architecture: .venv/.installed  ## redraw docs/ARCHITECTURE.md's import graph from the code
+	$(PY) tools/import_graph.py
 
 bench: .venv/.installed  ## forward-pass timing table of the README (CPU, 2 threads)
 	$(PY) bench/bench_model.py

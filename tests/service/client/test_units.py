@@ -164,16 +164,19 @@ def test_target_host() -> None:
 
 def test_the_client_package_imports_nothing_of_the_server() -> None:
     """The robot's install has no torch, FastAPI or model: importing every client module must
-    not need them (the venv test checks the same from a real client-only install)."""
+    not need them, and of our own modules it loads only the robot's room and the wire (what the
+    import contract in pyproject.toml states; the venv test checks the same from a real robot
+    install)."""
     code = (
         "import sys, service.client, service.client.cli, service.client.bag, service.client.files, "
         "service.client.tls\n"
         # (grpc_tools, grpc_health, grpc_reflection: grpc's __init__ imports them itself where installed)
         "heavy = {'torch', 'fastapi', 'starlette', 'uvicorn', 'pydantic', 'pydantic_settings', 'prometheus_client', "
-        "'model'}\n"
-        "server = {'service.engine', 'service.worker', 'service.workers', 'service.http_app', 'service.grpc_server', "
-        "'service.settings', 'service.server', 'service.metrics'}\n"
-        "print(sorted(m for m in sys.modules if m.split('.')[0] in heavy or m in server))\n"
+        "'model', 'cfnet_geometry'}\n"
+        "room = ('service.client', 'service.wire', 'service.pb')\n"
+        "ours = [m for m in sys.modules if m.split('.')[0] == 'service' and m != 'service']\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] in heavy)"
+        " + sorted(m for m in ours if not m.startswith(room)))\n"
     )
     done = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
