@@ -1,8 +1,10 @@
-"""The robot's install: a fresh venv with only ``pip install '<repo>[client]'`` (a real,
-non-editable wheel build of this tree, from its files) has neither torch nor FastAPI nor
-grpcio-tools, imports the gRPC stubs its build step generated, and its ``python -m
-service.client`` gets the same maps from the real server (random weights, 64×128) over gRPC
-(unary and streaming) and HTTP. Prints the venv's size (README, "Robot client").
+"""The robot's install: a fresh venv with only ``pip install '<repo>/robot'`` (the cfnet-robot
+distribution, a real non-editable wheel build of this tree, from its files) ships the robot's room
+and the wire and nothing else of ours, has neither torch nor FastAPI nor grpcio-tools, imports the
+committed gRPC stubs (from outside the checkout and from inside it, where the checkout's own
+``service/`` comes first), and its ``python -m service.client`` gets the same maps from the real
+server (random weights, 64×128) over gRPC (unary and streaming) and HTTP. Prints the venv's size
+(README, "Robot client").
 
 Needs the package index pip is configured with (as ``make install`` does)."""
 
@@ -24,6 +26,10 @@ pytestmark = pytest.mark.slow
 
 #: What the robot must not get: the server, the model's framework, the stub generator.
 SERVER_ONLY = ("torch", "fastapi", "uvicorn", "starlette", "pydantic", "prometheus-client", "grpcio-tools")
+#: The only files of ours a robot gets: the package's __init__ and the robot's room and the wire
+#: (the import contracts of pyproject.toml: the client imports only itself and the wire).
+ROBOT_FILES = ("service/__init__.py", "service/__pycache__/__init__.", "service/py.typed", "service/client/",
+               "service/wire/", "service/pb/", "service/ros2/")  # fmt: skip
 
 
 def _export(dest: Path) -> Path:
@@ -54,11 +60,21 @@ def client_venv(tmp_path_factory: pytest.TempPathFactory) -> Path:
     subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, capture_output=True, timeout=300)
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PIP_REQUIRE_VIRTUALENV")}
     done = subprocess.run(
-        [str(venv / "bin" / "python"), "-m", "pip", "install", "--quiet", f"{source}[client]"],
+        [str(venv / "bin" / "python"), "-m", "pip", "install", "--quiet", str(source / "robot")],
         cwd=root, env=env, capture_output=True, text=True, timeout=1500,
     )  # fmt: skip
-    assert done.returncode == 0, f"pip install '.[client]' failed:\n{done.stdout}\n{done.stderr}"
+    assert done.returncode == 0, f"pip install ./robot failed:\n{done.stdout}\n{done.stderr}"
     return venv
+
+
+def test_the_robot_distribution_has_the_client_dependencies() -> None:
+    """robot/pyproject.toml lists exactly the root's base dependencies plus its [client] extra."""
+    import tomllib
+
+    root = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
+    robot = tomllib.loads((REPO / "robot" / "pyproject.toml").read_text())["project"]
+    assert sorted(robot["dependencies"]) == sorted(root["dependencies"] + root["optional-dependencies"]["client"])
+    assert robot["version"] == root["version"] and robot["requires-python"] == root["requires-python"]
 
 
 @pytest.fixture(scope="module")
@@ -84,12 +100,22 @@ def test_client_install_has_no_server_and_reaches_the_server(
         [python, "-m", "pip", "list", "--format=freeze"], capture_output=True, text=True, check=True, cwd=tmp_path
     ).stdout
     installed = {line.split("==")[0].lower().replace("_", "-") for line in listed.splitlines() if "==" in line}
-    assert "cfnet-service" in installed and {"grpcio", "protobuf", "httpx", "numpy", "pillow", "rosbags"} <= installed
+    assert "cfnet-robot" in installed and {"grpcio", "protobuf", "httpx", "numpy", "pillow", "rosbags"} <= installed
     assert not installed & set(SERVER_ONLY), sorted(installed & set(SERVER_ONLY))
+    # what the distribution ships: the robot's room and the wire, nothing of the server or the model
+    shipped = subprocess.run(
+        [python, "-c", "from importlib.metadata import files; print('\\n'.join(str(f) for f in files('cfnet-robot')))"],
+        capture_output=True, text=True, check=True, cwd=tmp_path,
+    ).stdout.split()
+    ours = [f for f in shipped if not f.startswith("cfnet_robot-")]
+    assert ours and not [f for f in ours if not f.startswith(ROBOT_FILES)], sorted(ours)
+    expected = {"service/client/cli.py", "service/wire/stubs.py", "service/wire/pb/cfnet/v1/stereo_depth_pb2.py"}
+    assert expected <= set(ours), sorted(ours)
     # run from outside the checkout: the installed package, its stubs from the wheel, nothing heavy
     probe = (
         "import importlib.util, sys, service, service.client, service.client.cli, service.client.bag\n"
         "from service.pb.cfnet.v1 import stereo_depth_pb2\n"
+        "from service.wire.stubs import pb\n"
         "print(service.__file__)\n"
         "print([m for m in ('torch', 'fastapi', 'uvicorn', 'grpc_tools') if importlib.util.find_spec(m)])\n"
     )
@@ -97,6 +123,17 @@ def test_client_install_has_no_server_and_reaches_the_server(
     assert done.returncode == 0, done.stderr
     where, missing = done.stdout.splitlines()
     assert where.startswith(str(client_venv)) and missing == "[]", done.stdout
+    # and from inside the checkout, whose own service/ comes first on the path: its committed stubs
+    # import without grpcio-tools, and the CLI starts
+    checkout = client_venv.parent / "src"
+    done = subprocess.run([python, "-c", probe], cwd=checkout, env=_venv_env(), capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    where, missing = done.stdout.splitlines()
+    assert where.startswith(str(checkout)) and missing == "[]", done.stdout
+    done = subprocess.run(
+        [python, "-m", "service.client", "--help"], cwd=checkout, env=_venv_env(), capture_output=True, text=True
+    )
+    assert done.returncode == 0 and "--grpc-target" in done.stdout, done.stderr
 
     left, right = random_pair(64, 128, seed=7)
     (tmp_path / "pairs").mkdir()
