@@ -330,8 +330,7 @@ def _maps(result: Any) -> dict[str, np.ndarray]:
 def test_grpc_through_nginx_unary_and_streaming(
     stack: Stack, pair: tuple[np.ndarray, np.ndarray], reference: dict[str, np.ndarray]
 ) -> None:
-    from service.pb.cfnet.v1 import stereo_depth_pb2_grpc as pb_grpc
-
+    from service.wire.pb.cfnet.v1 import stereo_depth_pb2_grpc as pb_grpc
     from service.wire.stubs import pb
 
     before = [_disparity_count(s, "grpc", "Predict", "OK") for s in stack.services]
@@ -407,8 +406,8 @@ def test_mutual_tls_admits_the_robot_and_refuses_the_rest(
     if not HAS_GRPC:
         return
     import grpc
-    from service.pb.cfnet.v1 import stereo_depth_pb2_grpc as pb_grpc
 
+    from service.wire.pb.cfnet.v1 import stereo_depth_pb2_grpc as pb_grpc
     from service.wire.stubs import pb
 
     with stack.grpc_channel("robot-001") as channel:
@@ -574,8 +573,7 @@ def test_requests_keep_succeeding_when_an_instance_stops(
             _assert_same_maps(load_npz(response.content), reference, int(response.headers["X-CFNet-Batch-Size"]))
     assert _disparity_count(survivor, "http", DISPARITY, "200") - before == 4
     if HAS_GRPC:
-        from service.pb.cfnet.v1 import stereo_depth_pb2_grpc as pb_grpc
-
+        from service.wire.pb.cfnet.v1 import stereo_depth_pb2_grpc as pb_grpc
         from service.wire.stubs import pb
 
         with stack.grpc_channel() as channel:
