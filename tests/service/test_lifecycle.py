@@ -285,3 +285,18 @@ def test_grpc_listens_only_once_a_worker_is_ready(tmp_path: Path) -> None:
         assert pb.PredictResponse.FromString(answer).result.status == pb.FRAME_STATUS_OK
     finally:
         proc.stop()
+
+
+def test_the_lifecycle_goes_through_its_states_in_order(tmp_path: Path) -> None:
+    """service.server.Lifecycle: starting -> serving (gRPC listens) -> leaving (the shutdown delay)
+    -> draining -> stopped, each once, as its log says."""
+    proc = fake_server(tmp_path, fake_delay_s="0.05", shutdown_delay_s="1")
+    try:
+        proc.wait_ready()
+        proc.proc.send_signal(signal.SIGTERM)
+        assert proc.proc.wait(timeout=120) == 0, proc.log()
+        moves = re.findall(r"lifecycle: (\w+) -> (\w+)", proc.log())
+        assert moves == [("starting", "serving"), ("serving", "leaving"), ("leaving", "draining"),
+                         ("draining", "stopped")], proc.log()  # fmt: skip
+    finally:
+        proc.stop()
