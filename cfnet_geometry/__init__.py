@@ -15,8 +15,7 @@ alike (plain slicing), so the model's torch and numpy paths crop with the same c
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any, TypeVar, cast
+from typing import Any, NamedTuple, TypeVar, cast
 
 __all__ = ["MIN_SIDE", "PAD_MULTIPLE", "Padding", "crop", "padded_shape", "padded_size"]
 
@@ -36,9 +35,8 @@ def padded_shape(height: int, width: int, multiple: int = PAD_MULTIPLE) -> tuple
     return padded_size(height, multiple), padded_size(width, multiple)
 
 
-@dataclass(frozen=True)
-class Padding:
-    """Rows added at the top and columns added on the right, px."""
+class Padding(NamedTuple):
+    """Rows added at the top and columns added on the right, px (equal to the tuple ``(top, right)``)."""
 
     top: int
     right: int

@@ -185,17 +185,17 @@ def normalize(images: np.ndarray, mean: Sequence[float], std: Sequence[float]) -
 
 
 def pad_top_right(x: np.ndarray, multiple: int) -> tuple[np.ndarray, Padding]:
-    """Zero-pad B×C×H×W at the top and right to multiples of ``multiple`` (numpy's twin of
-    :func:`model.preprocess.pad_top_right`; the geometry is :mod:`cfnet_geometry`'s)."""
+    """Zero-pad B×C×H×W at the top and right to multiples of ``multiple`` → (padded, (top, right))
+    (numpy's twin of :func:`model.preprocess.pad_top_right`; the geometry is :mod:`cfnet_geometry`'s)."""
     pad = Padding.of(int(x.shape[-2]), int(x.shape[-1]), multiple)
     if pad.top or pad.right:
         x = np.pad(x, ((0, 0), (0, 0), (pad.top, 0), (0, pad.right)))
     return x, pad
 
 
-def crop_top_right(x: np.ndarray, pad: Padding) -> np.ndarray:
-    """Undo :func:`pad_top_right` on a …×H×W array."""
-    return crop(x, pad)
+def crop_top_right(x: np.ndarray, pad: tuple[int, int]) -> np.ndarray:
+    """Undo :func:`pad_top_right` on a …×H×W array (``pad``: its ``(top, right)``)."""
+    return crop(x, Padding(*pad))
 
 
 # ------------------------------------------------------------------------ the predictor
