@@ -6,7 +6,7 @@ LOCK ?= requirements/dev.lock
 # where pip finds the CPU build of torch (PyPI has none for Linux; its hash is in the lock)
 TORCH_FIND_LINKS ?= /opt/wheels
 
-.PHONY: install serve test lint typecheck bench bench-service bench-ros2 gpu-check proto deploy-check image image-gpu lock stack-test clean
+.PHONY: install serve test lint typecheck bench bench-service bench-ros2 gpu-check proto architecture deploy-check image image-gpu lock stack-test clean
 
 # A fresh virtual environment exactly as the lock says: pinned, hash-checked (pip refuses anything
 # unlisted or with another hash), then this project editable without build isolation (its build
@@ -31,7 +31,6 @@ QUIET_PIP = 2>&1 | { grep -v -e "is ignored: it is neither a file nor a director
 	set -o pipefail; PYTHONWARNINGS="ignore:Editable installation" \
 		.venv/bin/pip install -q --no-deps --no-build-isolation -e . $(QUIET_PIP)
 	.venv/bin/pip check >/dev/null || { .venv/bin/pip check; exit 1; }
-	$(PY) -m service.proto_gen
 	touch $@
 
 install: .venv/.installed  ## set up (idempotent)
@@ -42,15 +41,21 @@ serve: .venv/.installed  ## run the service on its default configuration (shippe
 test: .venv/.installed  ## the whole test suite, as CI runs it
 	OMP_WAIT_POLICY=PASSIVE $(PY) -m pytest -q
 
-lint: .venv/.installed  ## ruff, and the lock files against pyproject.toml
-	$(PY) -m ruff check model service tests bench deploy requirements
+lint: .venv/.installed  ## ruff, the lock files, the committed gRPC stubs against proto/, the import contracts, the picture
+	$(PY) -m ruff check model service cfnet_geometry tests bench deploy tools requirements
 	$(PY) requirements/check_lock.py check
+	$(PY) -m service.proto_gen --check
+	$(dir $(PY))lint-imports
+	$(PY) tools/import_graph.py --check
 
 typecheck: .venv/.installed
-	$(PY) -m mypy model service
+	$(PY) -m mypy model service cfnet_geometry
 
-proto: .venv/.installed  ## regenerate the gRPC stubs from proto/
+proto: .venv/.installed  ## regenerate the committed gRPC stubs (service/wire/pb/) from proto/; commit them
 	$(PY) -m service.proto_gen
+
+architecture: .venv/.installed  ## redraw docs/ARCHITECTURE.md's import graph from the code
+	$(PY) tools/import_graph.py
 
 bench: .venv/.installed  ## forward-pass timing table of the README (CPU, 2 threads)
 	$(PY) bench/bench_model.py
@@ -82,7 +87,7 @@ image:  ## the CPU image cfnet-service:cpu (torch 2.13.0+cpu from docker/require
 image-gpu:  ## the GPU image cfnet-service:gpu (PyPI's CUDA torch from docker/requirements/gpu.lock)
 	$(IMAGE_ENV) bash docker/build.sh gpu $(IMAGE):gpu
 
-lock: .venv/.installed  ## re-resolve every lock file from pyproject.toml (uv, with hashes): a deliberate upgrade
+lock: .venv/.installed  ## the lock files from pyproject.toml (uv, hashes; keeps what still fits, UPGRADE=1 for the newest)
 	bash requirements/lock.sh
 
 stack-test: .venv/.installed  ## the compose stack end to end (needs a Docker engine and the CPU image)

@@ -84,8 +84,8 @@ async def fake_service(port_file: Path, delay_s: float, height: int, width: int)
     """StreamPredict and GetModelInfo, answered at once (after ``delay_s``) with fixed maps."""
     import grpc
 
-    from service.grpc_messages import map_message
-    from service.stubs import SERVICE_NAME, pb
+    from service.wire.messages import map_message
+    from service.wire.stubs import SERVICE_NAME, pb
 
     rng = np.random.default_rng(0)
     disparity = map_message(rng.uniform(5, 60, (height, width)).astype(np.float32))

@@ -6,8 +6,10 @@
 #   requirements/dev-gpu.lock     [dev] + requirements/dev-gpu.in (PyPI's CUDA torch): a GPU dev host
 #   docker/requirements/cpu.lock  [service] + docker/requirements/cpu.in (torch 2.13.0+cpu)
 #   docker/requirements/gpu.lock  [service] + docker/requirements/gpu.in (PyPI's CUDA torch)
-# Upgrading is a deliberate commit: `make lock` (or `bash requirements/lock.sh dev` for one), then
-# the whole CI. uv resolves to the newest releases the requirements allow, so run it only to change.
+# uv keeps every version the lock already has that the requirements still allow (a new or changed
+# requirement moves only what it must); UPGRADE=1 re-resolves to the newest releases. Either way
+# it is a deliberate commit: `make lock` (or `bash requirements/lock.sh dev` for one), then the
+# whole CI.
 #   TORCH_CPU_FIND_LINKS  where the CPU build of torch lies (PyPI has none for Linux; default
 #                         /opt/wheels; elsewhere e.g. https://download.pytorch.org/whl/cpu/torch/)
 #   TORCH_GPU_INDEX       another index for the GPU lock's torch, e.g.
@@ -24,7 +26,8 @@ common=(--generate-hashes --python-version 3.11 --python-platform x86_64-manylin
 
 # The other locks take the dev lock's version of every package they share with it (torch aside), so
 # the images and a GPU host run what CI tested: dev is compiled first, the rest constrained by it.
-shared="$(mktemp)"
+# (a fixed relative path: uv names it in the locks' "via" comments)
+shared=requirements/.dev-pins.txt
 trap 'rm -f "$shared"' EXIT
 
 variants=("$@")
@@ -50,6 +53,11 @@ for variant in "${variants[@]}"; do
         [ -f requirements/dev.lock ] || { echo "lock.sh: lock dev first" >&2; exit 1; }
         "$PY" requirements/check_lock.py constraints requirements/dev.lock --exclude torch >"$shared"
         extra_args+=(--constraint "$shared")
+    fi
+    if [ -f "$out" ] && [ "${UPGRADE:-0}" != 1 ]; then
+        cp "$out" "$out.tmp"  # uv prefers the versions of an existing output file
+    else
+        rm -f "$out.tmp"
     fi
     "$UV" pip compile pyproject.toml "$in" --extra "$extra" "${common[@]}" "${extra_args[@]+"${extra_args[@]}"}" \
         -o "$out.tmp"

@@ -327,21 +327,23 @@ def test_bad_parameters_are_named(values: dict[str, Any], match: str) -> None:
 
 
 def test_the_node_imports_only_the_client_and_ros() -> None:
-    """The robot's side: no torch, no model, no server module (the client may use the shared
-    message conversions and stubs). The ROS modules are checked where rclpy is installed."""
+    """The robot's side, at run time as the import contract says it statically ([tool.importlinter]):
+    every module of ours the node loads is the robot's room (service.ros2, service.client) or the
+    wire, and none of the server's third-party stack (torch, FastAPI, pydantic) comes along. The ROS
+    modules are checked where rclpy is installed."""
     modules = ["service.ros2", "service.ros2.bridge", "service.ros2.camera", "service.ros2.cloud",
                "service.ros2.config", "service.ros2.conversions", "service.ros2.diagnostics",
                "service.ros2.environment", "service.ros2.pairing", "service.ros2.__main__"]  # fmt: skip
     if rclpy_error() is None:
         modules += ["service.ros2.node", "service.ros2.outputs"]
-    forbidden = (
-        "torch", "model", "fastapi", "uvicorn", "pydantic", "service.engine", "service.grpc_server",
-        "service.http_app", "service.worker", "service.workers", "service.batching", "service.server",
-    )  # fmt: skip
+    rooms = ("service.ros2", "service.client", "service.wire", "service.pb")
+    server_stack = ("torch", "fastapi", "uvicorn", "starlette", "pydantic", "prometheus_client")
     code = (
         "import importlib, sys\n"
         f"for m in {modules!r}: importlib.import_module(m)\n"
-        f"bad = sorted(m for m in sys.modules if m.split('.')[0] in {forbidden!r} or m in {forbidden!r})\n"
+        "ours = [m for m in sys.modules if m.split('.')[0] in ('service', 'model', 'cfnet_geometry')]\n"
+        f"bad = sorted(m for m in ours if m != 'service' and not m.startswith({rooms!r}))\n"
+        f"bad += sorted(m for m in sys.modules if m.split('.')[0] in {server_stack!r})\n"
         "print(bad)\n"
     )
     done = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)

@@ -20,11 +20,11 @@ import httpx
 import numpy as np
 import pytest
 
-from service.grpc_messages import image_message
 from service.server import write_port_file
-from service.stubs import SERVICE_NAME, pb
+from service.wire.messages import image_message
+from service.wire.stubs import SERVICE_NAME, pb
+from tests.service.fakes import FAKE_SERVER, fake_server, pair, ran
 from tests.service.helpers import BASE_ENV, REPO, ServiceProcess, encode, load_npz, metric, pair_files
-from tests.service.test_grpc_behaviour import FAKE_SERVER, fake_server, pair, ran
 
 DRAINING_LOG = "draining: refusing new requests"
 
@@ -283,5 +283,20 @@ def test_grpc_listens_only_once_a_worker_is_ready(tmp_path: Path) -> None:
         with grpc.insecure_channel(proc.grpc_target) as channel:
             answer = channel.unary_unary(f"/{SERVICE_NAME}/Predict")(_predict_request(320), timeout=60)
         assert pb.PredictResponse.FromString(answer).result.status == pb.FRAME_STATUS_OK
+    finally:
+        proc.stop()
+
+
+def test_the_lifecycle_goes_through_its_states_in_order(tmp_path: Path) -> None:
+    """service.server.Lifecycle: starting -> serving (gRPC listens) -> leaving (the shutdown delay)
+    -> draining -> stopped, each once, as its log says."""
+    proc = fake_server(tmp_path, fake_delay_s="0.05", shutdown_delay_s="1")
+    try:
+        proc.wait_ready()
+        proc.proc.send_signal(signal.SIGTERM)
+        assert proc.proc.wait(timeout=120) == 0, proc.log()
+        moves = re.findall(r"lifecycle: (\w+) -> (\w+)", proc.log())
+        assert moves == [("starting", "serving"), ("serving", "leaving"), ("leaving", "draining"),
+                         ("draining", "stopped")], proc.log()  # fmt: skip
     finally:
         proc.stop()
