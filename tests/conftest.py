@@ -3,7 +3,7 @@
 ``@pytest.mark.system(available, reason)`` (or :func:`require_system` inside a test) marks a test
 that needs something of the machine's rather than of the lock (Debian's nginx, prometheus or
 wallpaper packages, openssl, kubectl): it skips, with the reason, where that is missing, except
-under ``CFNET_REQUIRE_SYSTEM=1``, which ``.ci/run`` sets after installing them: there a missing
+under ``CFNET_TEST_REQUIRE_SYSTEM=1``, which ``.ci/run`` sets after installing them: there a missing
 tool fails the test, so CI never passes by skipping what it was meant to run.
 
 ONNX exports:
@@ -27,7 +27,7 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 #: .ci/run's promise that the machine's tools are installed (see the module docstring)
-REQUIRE_SYSTEM = os.environ.get("CFNET_REQUIRE_SYSTEM", "") == "1"
+REQUIRE_SYSTEM = os.environ.get("CFNET_TEST_REQUIRE_SYSTEM", "") == "1"
 
 
 def require_system(available: bool, reason: str) -> None:
@@ -35,7 +35,7 @@ def require_system(available: bool, reason: str) -> None:
     if available:
         return
     if REQUIRE_SYSTEM:
-        pytest.fail(f"CFNET_REQUIRE_SYSTEM=1 (CI), yet: {reason}", pytrace=False)
+        pytest.fail(f"CFNET_TEST_REQUIRE_SYSTEM=1 (CI), yet: {reason}", pytrace=False)
     pytest.skip(reason)
 
 

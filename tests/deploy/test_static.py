@@ -91,7 +91,8 @@ def test_every_cfnet_variable_named_in_the_deployment_exists() -> None:
     ]
     unknown = {}
     for path in files:
-        names = set(re.findall(r"\bCFNET_[A-Z0-9_]+\b", path.read_text()))
+        # CFNET_TEST_* belong to the test suite (tests/conftest.py), not to the service
+        names = set(re.findall(r"\bCFNET_(?!TEST_)[A-Z0-9_]+\b", path.read_text()))
         bad = names - SETTINGS - COMPOSE_VARS
         if bad:
             unknown[path.name] = sorted(bad)

@@ -1,7 +1,7 @@
 """The texture bank (model/data/photos.py): its sources, their photographs, and what never enters it.
 
 A test of an optional source (a Debian wallpaper package) runs where the package is installed; where
-it is not, it is skipped, except in CI (``CFNET_REQUIRE_SYSTEM=1``, after deploy/ci_checks.sh has
+it is not, it is skipped, except in CI (``CFNET_TEST_REQUIRE_SYSTEM=1``, after deploy/ci_checks.sh has
 installed them), where a missing package fails it (tests/conftest.py's ``require_system``).
 """
 
