@@ -232,7 +232,7 @@ def main(argv: list[str] | None = None) -> int:
     weights = {"weights": predictor(a.checkpoint)}
     tmp = None
     if a.fp16_roundtrip:
-        from model.train import export_weights
+        from model.checkpoint import export_weights
 
         tmp = tempfile.TemporaryDirectory()
         path16 = os.path.join(tmp.name, "roundtrip.fp16.pt")

@@ -4,6 +4,10 @@ The reference saves ``torch.save({'epoch', 'model', 'optimizer'})`` where ``mode
 state_dict of an ``nn.DataParallel`` (keys prefixed ``module.``). We accept that, a bare
 state_dict, and ``_orig_mod.`` prefixes from ``torch.compile``, always through
 ``torch.load(weights_only=True)`` so that a checkpoint can never run code.
+
+:func:`export_weights` turns a training checkpoint into the file that ships (``python -m
+model.train export``): it lives here, beside the format it writes, so that code which only needs
+the shipped weights' helpers does not import the trainer.
 """
 
 from __future__ import annotations
@@ -17,6 +21,9 @@ from typing import Any
 
 import torch
 from torch import nn
+
+from model.cfnet import CFNet
+from model.config import Activation, CFNetConfig
 
 logger = logging.getLogger(__name__)
 
@@ -167,3 +174,31 @@ def save_checkpoint(
     torch.save(obj, tmp)
     os.replace(tmp, path)
     return file_sha256(path)[:12]
+
+
+def export_weights(
+    ckpt: str | os.PathLike[str], out: str | os.PathLike[str], dtype: torch.dtype = torch.float16
+) -> str:
+    """Write the weights of a training checkpoint as a shippable file in the reference format.
+
+    The output is ``{'epoch', 'model', 'optimizer': None, 'cfnet': {...}}`` with ``module.`` keys and
+    floating-point tensors cast to ``dtype`` (fp16: ~46 MB); ``model.checkpoint.load_checkpoint`` and
+    the reference's ``load_state_dict(ckpt['model'])`` both read it. ``cfnet`` records the activation,
+    the training max disparity, the step and the recipe name. Returns the file's weights id.
+    """
+    ck = load_checkpoint(ckpt, map_location="cpu")
+    state = ck.extra.get("trainer", {}) if isinstance(ck.extra.get("trainer"), dict) else {}
+    activation: Activation = state.get("activation", "mish")
+    maxdisp = int(state.get("max_disparity", 256))
+    net = CFNet(CFNetConfig(max_disparity=maxdisp, activation=activation))
+    load_into(net, ck.state_dict)
+    meta = {
+        "activation": activation,
+        "trained_max_disparity": maxdisp,
+        "step": int(state.get("step", 0)),
+        "recipe": state.get("config", {}).get("name", "unknown"),
+        "source_weights_id": ck.weights_id,
+    }
+    wid = save_checkpoint(out, net, optimizer=None, epoch=ck.epoch or 0, extra={"cfnet": meta}, dtype=dtype)
+    logger.info("exported %s -> %s (%s, weights id %s)", ckpt, out, dtype, wid)
+    return wid

@@ -1,4 +1,4 @@
-"""Training: schedule, config, a few steps lower the loss, resume is bit-exact, export loads back."""
+"""The trainer: a few steps lower the loss, resume is bit-exact, export loads back, workers and signals."""
 
 from __future__ import annotations
 
@@ -10,102 +10,21 @@ import torch
 
 from model.checkpoint import load_checkpoint, load_into
 from model.preprocess import to_normalized_tensor
-from model.train import StepSchedule, TrainConfig, Trainer, export_weights, find_latest_checkpoint, load_config
-
-TINY = {"type": "synthetic", "length": 1, "height": 64, "width": 128, "max_disparity": 48}
-
-
-def _cfg(tmp_path: Path, **kw: object) -> TrainConfig:
-    base: dict[str, object] = dict(
-        name="tiny",
-        out_dir=str(tmp_path / "run"),
-        train=dict(TINY),
-        augment=None,
-        max_disparity=64,
-        activation="relu",
-        batch_size=1,
-        lr=1e-3,
-        max_steps=8,
-        num_workers=0,
-        num_threads=1,
-        log_every=100,
-        val_every=1000,
-        checkpoint_minutes=1e9,
-        schedule_unit="step",
-    )
-    base.update(kw)
-    return TrainConfig(**base)  # type: ignore[arg-type]
-
-
-def test_step_schedule_reference_semantics() -> None:
-    s = StepSchedule.parse(1e-3, "12,16,18,20:2")
-    assert s.lr(0) == 1e-3 and s.lr(11.9) == 1e-3
-    assert s.lr(12) == pytest.approx(5e-4) and s.lr(16) == pytest.approx(2.5e-4) and s.lr(19) == pytest.approx(1.25e-4)
-    assert StepSchedule.parse(1e-3, "300:10").lr(300) == pytest.approx(1e-4)
-    assert StepSchedule.parse(1e-3, "").lr(1e9) == 1e-3
-    with pytest.raises(ValueError):
-        StepSchedule.parse(1e-3, "12,16")
-
-
-def test_load_config_with_overrides(tmp_path: Path) -> None:
-    p = tmp_path / "c.yaml"
-    p.write_text("name: x\nmax_steps: 5\ntrain: {type: synthetic, length: 3}\n")
-    cfg = load_config(p, ["batch_size=4", "train.height=64", "augment.crop=[32,64]"])
-    assert cfg.batch_size == 4 and cfg.train["height"] == 64 and cfg.train["length"] == 3
-    aug = cfg.augment_config()
-    assert aug is not None and aug.crop == (32, 64)
-    with pytest.raises(ValueError, match="unknown config keys"):
-        load_config(p, ["bogus=1"])
-    with pytest.raises(ValueError, match="exactly one"):
-        load_config(p, ["epochs=3"])
-
-
-def _dataset_types(spec: dict[str, object]) -> list[str]:
-    if spec["type"] == "concat":
-        parts = spec["parts"]
-        assert isinstance(parts, list)
-        return [t for part in parts for t in _dataset_types(part)]
-    return [str(spec["type"])]
-
-
-def test_repo_recipes_parse() -> None:
-    """Every recipe in configs/ is one a run can start from: its own run folder (named after the
-    file, so two recipes never share runs/<name>), a search range the network takes, a schedule that
-    parses, an augmentation that builds, known dataset types, and synthetic data that renders."""
-    import yaml
-
-    from model.data.datasets import _BUILDERS, build_dataset
-
-    paths = sorted(Path("configs").glob("*.yaml"))
-    assert len(paths) >= 6, paths
-    for path in paths:
-        cfg = load_config(path)
-        assert cfg.name == yaml.safe_load(path.read_text())["name"] == path.stem, path
-        assert cfg.max_disparity % 32 == 0 and cfg.max_disparity >= 32, path
-        schedule = StepSchedule.parse(cfg.lr, cfg.lr_schedule)
-        assert 0 < schedule.lr(1e9) <= schedule.lr(0) == cfg.lr, path
-        cfg.augment_config()
-        for spec in (cfg.train, cfg.val, cfg.monitor):
-            if spec is None:
-                continue
-            assert set(_dataset_types(spec)) <= {"synthetic", *_BUILDERS}, (path, spec)
-            if spec["type"] == "synthetic":
-                gt = build_dataset({**spec, "length": 1})[0].disparity
-                assert gt is not None and gt.shape == (spec.get("height", 128), spec.get("width", 256)), path
-                assert float(gt.min()) > 0 and float(gt.max()) < cfg.max_disparity, path
+from model.train import Trainer, export_weights, find_latest_checkpoint, load_config
+from tests.model.train.fakes import TINY, tiny_config
 
 
 @pytest.mark.slow
 def test_few_steps_lower_the_loss_and_resume_is_exact(tmp_path: Path) -> None:
     torch.set_num_threads(1)
     # one fixed scene: a few Adam steps must fit it markedly better
-    tr = Trainer(_cfg(tmp_path, max_steps=12, checkpoint_every=10))
+    tr = Trainer(tiny_config(tmp_path, max_steps=12, checkpoint_every=10))
     batch = next(tr._loader())
     losses = [tr.train_step(batch)[0] for _ in range(12)]
     assert min(losses[-3:]) < 0.6 * losses[0], losses
 
     # resume: a run that checkpoints at step 2 continues with the same step-3 loss, bit for bit
-    cfg = _cfg(
+    cfg = tiny_config(
         tmp_path / "b",
         max_steps=3,
         checkpoint_every=2,
@@ -147,7 +66,7 @@ def test_few_steps_lower_the_loss_and_resume_is_exact(tmp_path: Path) -> None:
 @pytest.mark.slow
 def test_relu_to_mish_switch_keeps_weights(tmp_path: Path) -> None:
     torch.set_num_threads(1)
-    tr = Trainer(_cfg(tmp_path, max_steps=2, switch_to_mish_at=1))
+    tr = Trainer(tiny_config(tmp_path, max_steps=2, switch_to_mish_at=1))
     tr.fit()
     assert tr.activation == "mish" and tr.net.config.activation == "mish"  # type: ignore[union-attr]
     ck = find_latest_checkpoint(tr.cfg.run_dir)
@@ -162,7 +81,7 @@ def test_relu_to_mish_switch_keeps_weights(tmp_path: Path) -> None:
 def test_cpu_bf16_autocast_and_monitor_are_logged(tmp_path: Path) -> None:
     import json
 
-    from model.train import _autocast_dtype
+    from model.train.trainer import _autocast_dtype
 
     assert _autocast_dtype(torch.device("cpu"), "bf16") is torch.bfloat16
     assert _autocast_dtype(torch.device("cpu"), "fp32") is None
@@ -170,7 +89,7 @@ def test_cpu_bf16_autocast_and_monitor_are_logged(tmp_path: Path) -> None:
         _autocast_dtype(torch.device("cpu"), "fp16")
     torch.set_num_threads(1)
     tr = Trainer(
-        _cfg(tmp_path, max_steps=2, precision="bf16", monitor=dict(TINY), monitor_every=2, val=None)
+        tiny_config(tmp_path, max_steps=2, precision="bf16", monitor=dict(TINY), monitor_every=2, val=None)
     )
     loss, terms = tr.train_step(next(tr._loader()))
     assert np.isfinite(loss) and len(terms) == 9
@@ -187,7 +106,7 @@ def _worker_survives_sigterm(queue: object) -> None:
     import os
     import signal as sig
 
-    from model.train import _data_worker_init
+    from model.train.trainer import _data_worker_init
 
     _data_worker_init(0)
     os.kill(os.getpid(), sig.SIGTERM)  # a group-wide SIGTERM reaches the data workers too
@@ -205,16 +124,6 @@ def test_data_workers_leave_sigterm_to_the_trainer() -> None:
     assert p.exitcode == 0 and q.get(timeout=5) == 1
 
 
-def test_subpixel_config_is_validated(tmp_path: Path) -> None:
-    assert _cfg(tmp_path).subpixel_weight == 0.0 and _cfg(tmp_path).subpixel_stages == ["s2"]
-    with pytest.raises(ValueError, match="subpixel_weight"):
-        _cfg(tmp_path, subpixel_weight=-0.1)
-    with pytest.raises(ValueError, match="subpixel_stages"):
-        _cfg(tmp_path, subpixel_stages=["s4"])
-    with pytest.raises(ValueError, match="subpixel_stages"):
-        _cfg(tmp_path, subpixel_stages=[])
-
-
 @pytest.mark.slow
 def test_subpixel_weight_zero_is_the_reference_step_bit_for_bit(tmp_path: Path) -> None:
     """With the default (weight 0) a Trainer step is the reference loss and its Adam step exactly, and
@@ -224,7 +133,7 @@ def test_subpixel_weight_zero_is_the_reference_step_bit_for_bit(tmp_path: Path) 
     from model.losses import cfnet_loss, subpixel_loss
 
     torch.set_num_threads(1)
-    tr = Trainer(_cfg(tmp_path / "a", max_steps=1))
+    tr = Trainer(tiny_config(tmp_path / "a", max_steps=1))
     batch = next(tr._loader())
 
     def _no_extra(*args: object) -> None:
@@ -247,7 +156,9 @@ def test_subpixel_weight_zero_is_the_reference_step_bit_for_bit(tmp_path: Path) 
         assert torch.equal(p, q), name
 
     # weight 0.5 on both stages: loss = reference + 0.5·(s2 + s3), from the same starting weights
-    w = Trainer(_cfg(tmp_path / "b", max_steps=1, subpixel_weight=0.5, subpixel_stages=["s2", "s3"], log_every=1))
+    w = Trainer(
+        tiny_config(tmp_path / "b", max_steps=1, subpixel_weight=0.5, subpixel_stages=["s2", "s3"], log_every=1)
+    )
     gt = batch["disparity"]
     with torch.no_grad():
         out = copy.deepcopy(w.net).forward_train_with_distributions(left, right)

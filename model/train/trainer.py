@@ -1,13 +1,4 @@
-"""Training CFNet as the paper and the reference scripts describe (ARCHITECTURE.md §13-§15).
-
-Usage::
-
-    python -m model.train --config configs/synthetic_cpu.yaml [--resume auto|PATH] [key=value ...]
-    python -m model.train export --ckpt runs/synthetic_cpu/checkpoint_000500.ckpt \\
-        --out weights/cfnet_synthetic.fp16.pt
-
-``key=value`` overrides any config entry (dotted keys reach nested ones, values are parsed as YAML),
-e.g. ``max_steps=10 train.length=100 augment.crop=[64,128]``.
+"""The trainer: CFNet trained as the paper and the reference scripts describe (ARCHITECTURE.md §13-§15).
 
 What a run does:
 
@@ -21,224 +12,55 @@ What a run does:
   are identical); the optimizer restarts, as a second reference run with ``--loadckpt`` would;
 * data produced by DataLoader worker processes ahead of the trainer, each sample a pure function of
   (seed, position in the run), so resuming continues the same stream;
-* cheap periodic validation (EPE, bad 3 on a few held-out pairs), a ``metrics.jsonl`` log, a
-  progress bar on a terminal and log lines otherwise;
+* cheap periodic validation (EPE, bad 3 on a few held-out pairs: :mod:`model.train.validation`), a
+  ``metrics.jsonl`` log, a progress bar on a terminal and log lines otherwise;
 * checkpoints in the reference format (``{'epoch', 'model', 'optimizer'}``, ``module.`` keys) written
   by :func:`model.checkpoint.save_checkpoint`, with our trainer state (step, RNG states, scaler,
   activation, config) in an extra ``trainer`` entry, every ``checkpoint_minutes``, at the end and on
   SIGTERM/SIGINT;
 * CPU or CUDA from ``device`` (autocast bf16/fp16 on CUDA, bf16 on CPUs), ``num_threads`` intra-op
   threads; an optional real-image ``monitor`` set scored and logged now and then.
+
+The configuration is :mod:`model.train.config`, the command line :mod:`model.train.cli`.
 """
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import copy
 import json
 import logging
 import math
-import os
 import random
 import re
 import signal
 import sys
 import time
-from collections.abc import Iterator, Sequence
-from dataclasses import asdict, dataclass, field, fields
+from collections.abc import Iterator
+from dataclasses import asdict
 from pathlib import Path
 from types import FrameType
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import torch
-import yaml
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from model.checkpoint import load_checkpoint, load_into, save_checkpoint
 from model.config import Activation, CFNetConfig
-from model.data.augment import AugmentConfig
-from model.data.datasets import StereoDataset, TrainStream, build_dataset, collate_samples
+from model.data.datasets import TrainStream, build_dataset, collate_samples
 from model.losses import REFERENCE_WEIGHTS, cfnet_loss_terms, subpixel_loss
-from model.metrics import ErrorCounts, FractionCounts, error_counts, fraction_counts
 from model.precision import cpu_bf16_native, cpu_isa_summary
-from model.preprocess import pad_top_right, to_normalized_tensor
+from model.preprocess import to_normalized_tensor
+from model.train.config import Precision, StepSchedule, TrainConfig
+from model.train.validation import validate
 
-__all__ = [
-    "StepSchedule",
-    "TrainConfig",
-    "Trainer",
-    "export_weights",
-    "find_latest_checkpoint",
-    "load_config",
-    "main",
-]
+__all__ = ["CKPT_PATTERN", "Trainer", "find_latest_checkpoint"]
 
 logger = logging.getLogger(__name__)
 
-Precision = Literal["fp32", "bf16", "fp16"]
 CKPT_PATTERN = re.compile(r"checkpoint_(\d+)\.ckpt$")
-
-
-# ----------------------------------------------------------------------------- configuration
-
-
-@dataclass
-class TrainConfig:
-    """One training run. Field names are the YAML keys.
-
-    Attributes:
-        name: run name; checkpoints and logs go to ``out_dir`` (default ``runs/<name>``).
-        train: dataset spec for :func:`model.data.build_dataset`.
-        val: dataset spec of the held-out pairs validated every ``val_every`` steps (None: no validation).
-        augment: :class:`~model.data.augment.AugmentConfig` fields; None disables augmentation.
-        max_disparity: the network's search range, px (multiple of 32).
-        activation: "relu" or "mish" at the start of the run.
-        switch_to_mish_at: step at which a ReLU run switches to Mish (None: never).
-        batch_size, lr: per step; Adam betas are the reference's (0.9, 0.999), no weight decay.
-        lr_schedule: "m1,m2,...:r" (reference --lrepochs); empty for a constant LR.
-        schedule_unit: "epoch" (milestones in passes over ``train``) or "step".
-        max_steps / epochs: run length; give one (epochs converts with len(train) / batch_size).
-        init_from: checkpoint whose weights (only) start the run (the paper's stage 2/3, or stage 1b).
-        seed: seeds the weights and the data stream (the reference uses torch.manual_seed(1)).
-        device: "cpu", "cuda" or "cuda:N". precision: autocast dtype: bf16 or fp16 on CUDA, bf16 on
-            a CPU (worth it only with AMX or AVX-512-BF16: the trainer warns otherwise); the loss,
-            the gradients' master weights and Adam stay fp32.
-        monitor: an extra dataset spec scored every ``monitor_every`` steps and only logged (e.g. the
-            real motorcycle pair: a look at transfer to real images, never trained on and never used
-            to pick a checkpoint). None: no monitor.
-        num_threads: torch intra-op threads of the trainer process; num_workers: DataLoader workers.
-        prefetch_factor: batches each worker prepares ahead.
-        log_every, val_every: in steps. val_max_pairs: at most this many validation pairs.
-        checkpoint_minutes: wall-clock interval between checkpoints; checkpoint_every: also every N
-            steps (None: time only). keep_checkpoints: how many periodic checkpoints to keep.
-        subpixel_weight: weight of :func:`model.losses.subpixel_loss` (nats) added to the reference
-            loss for each stage of ``subpixel_stages``; 0 (default): the reference loss exactly, and
-            the stage distributions are not even returned. docs/training.md gives the measured 0.7.
-        subpixel_stages: the stages it supervises: "s2" (1/2, the final output) and/or "s3" (1/4).
-    """
-
-    name: str = "run"
-    train: dict[str, Any] = field(default_factory=lambda: {"type": "synthetic", "length": 100000})
-    val: dict[str, Any] | None = None
-    augment: dict[str, Any] | None = field(default_factory=dict)
-    max_disparity: int = 192
-    activation: Activation = "mish"
-    switch_to_mish_at: int | None = None
-    batch_size: int = 1
-    lr: float = 1e-3
-    lr_schedule: str = ""
-    schedule_unit: Literal["epoch", "step"] = "epoch"
-    max_steps: int | None = None
-    epochs: int | None = None
-    init_from: str | None = None
-    seed: int = 1
-    device: str = "cpu"
-    precision: Precision = "fp32"
-    num_threads: int = 1
-    num_workers: int = 1
-    prefetch_factor: int = 4
-    log_every: int = 10
-    val_every: int = 200
-    val_max_pairs: int = 8
-    monitor: dict[str, Any] | None = None
-    monitor_every: int = 1000
-    checkpoint_minutes: float = 15.0
-    checkpoint_every: int | None = None
-    keep_checkpoints: int = 2
-    out_dir: str | None = None
-    subpixel_weight: float = 0.0
-    subpixel_stages: list[str] = field(default_factory=lambda: ["s2"])
-
-    def __post_init__(self) -> None:
-        CFNetConfig(max_disparity=self.max_disparity, activation=self.activation)  # validates both
-        if (self.max_steps is None) == (self.epochs is None):
-            raise ValueError("give exactly one of max_steps and epochs")
-        if self.batch_size < 1:
-            raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
-        if self.precision not in ("fp32", "bf16", "fp16"):
-            raise ValueError(f"precision must be fp32, bf16 or fp16, got {self.precision!r}")
-        if self.schedule_unit not in ("epoch", "step"):
-            raise ValueError(f"schedule_unit must be 'epoch' or 'step', got {self.schedule_unit!r}")
-        StepSchedule.parse(self.lr, self.lr_schedule)  # validates the string
-        if not (self.subpixel_weight >= 0 and math.isfinite(self.subpixel_weight)):
-            raise ValueError(f"subpixel_weight must be finite and >= 0, got {self.subpixel_weight}")
-        if not self.subpixel_stages or not set(self.subpixel_stages) <= {"s2", "s3"}:
-            raise ValueError(f"subpixel_stages must be a non-empty subset of ['s2', 's3'], got {self.subpixel_stages}")
-
-    @property
-    def run_dir(self) -> Path:
-        return Path(self.out_dir) if self.out_dir else Path("runs") / self.name
-
-    def augment_config(self) -> AugmentConfig | None:
-        if self.augment is None:
-            return None
-        kw = dict(self.augment)
-        for key in ("crop", "occlusion_row_half", "occlusion_col_half"):
-            if kw.get(key) is not None:
-                kw[key] = tuple(kw[key])
-        return AugmentConfig(**kw)
-
-
-def _set_dotted(cfg: dict[str, Any], key: str, value: Any) -> None:
-    node = cfg
-    parts = key.split(".")
-    for p in parts[:-1]:
-        if not isinstance(node.get(p), dict):
-            node[p] = {}
-        node = node[p]
-    node[parts[-1]] = value
-
-
-def load_config(path: str | Path | None, overrides: Sequence[str] = ()) -> TrainConfig:
-    """Read a YAML recipe and apply ``key=value`` overrides (values parsed as YAML)."""
-    raw: dict[str, Any] = {}
-    if path is not None:
-        loaded = yaml.safe_load(Path(path).read_text())
-        if not isinstance(loaded, dict):
-            raise ValueError(f"{path}: a config must be a YAML mapping")
-        raw = loaded
-    for item in overrides:
-        if "=" not in item:
-            raise ValueError(f"override {item!r} is not key=value")
-        key, value = item.split("=", 1)
-        _set_dotted(raw, key.strip(), yaml.safe_load(value))
-    known = {f.name for f in fields(TrainConfig)}
-    unknown = sorted(set(raw) - known)
-    if unknown:
-        raise ValueError(f"unknown config keys {unknown}; known: {sorted(known)}")
-    return TrainConfig(**raw)
-
-
-@dataclass(frozen=True)
-class StepSchedule:
-    """The reference step rule: lr = base / r^(number of milestones ≤ t)."""
-
-    base: float
-    milestones: tuple[float, ...]
-    rate: float
-
-    @staticmethod
-    def parse(base: float, spec: str) -> StepSchedule:
-        """Parse "e1,e2,...:r" (empty string: constant LR)."""
-        spec = spec.strip()
-        if not spec:
-            return StepSchedule(base, (), 1.0)
-        if ":" not in spec:
-            raise ValueError(f"lr_schedule {spec!r} must read 'm1,m2,...:rate'")
-        ms, rate = spec.split(":", 1)
-        milestones = tuple(sorted(float(m) for m in ms.split(",") if m.strip()))
-        r = float(rate)
-        if r <= 0:
-            raise ValueError(f"lr_schedule rate must be positive, got {r}")
-        return StepSchedule(base, milestones, r)
-
-    def lr(self, t: float) -> float:
-        """Learning rate at time t (epochs or steps, matching the milestones)."""
-        n = sum(1 for m in self.milestones if t >= m)
-        return self.base / (self.rate**n)
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -279,51 +101,6 @@ def _autocast_dtype(device: torch.device, precision: Precision) -> torch.dtype |
             raise ValueError("precision fp16 needs CUDA; on a CPU use bf16 (native with AMX / AVX-512-BF16) or fp32")
         return torch.bfloat16
     return torch.bfloat16 if precision == "bf16" else torch.float16
-
-
-def validate(
-    net: torch.nn.Module, dataset: StereoDataset, device: torch.device, max_pairs: int, max_disparity: float
-) -> dict[str, float]:
-    """EPE / bad-1 / bad-3 / D1 and pixel locking of ``net`` (eval mode) over up to ``max_pairs``
-    pairs, pooled over pixels.
-
-    Pairs are padded to /32 at the top and right and the prediction cropped back. Ground truth at or
-    beyond ``max_disparity`` is excluded, as in training.
-    """
-    was_training = net.training
-    net.eval()
-    total = ErrorCounts()
-    fractions = FractionCounts.empty()
-    try:
-        with torch.inference_mode():
-            for i in range(min(max_pairs, len(dataset))):
-                s = dataset[i]
-                if s.disparity is None:
-                    continue
-                left = to_normalized_tensor(s.left, device)
-                right = to_normalized_tensor(s.right, device)
-                h, w = s.left.shape[:2]
-                lp, _ = pad_top_right(left)
-                rp, pad = pad_top_right(right)
-                out = net.infer(lp, rp)  # type: ignore[operator]
-                disp = out.disparity[0, pad.top : pad.top + h, :w].float().cpu().numpy()
-                mask = s.disparity < max_disparity
-                total = total + error_counts(disp, s.disparity, mask)
-                fractions = fractions + fraction_counts(disp, mask & (s.disparity > 0))
-    finally:
-        net.train(was_training)
-    m = total.metrics()
-    locking = fractions.metrics()["locking"]
-    assert isinstance(locking, float)
-    return {
-        "epe": m["epe"],
-        "bad1": m["bad1"],
-        "bad3": m["bad3"],
-        "d1": m["d1"],
-        # share of predictions within 0.1 px of an integer (0.2 when fractions are uniform)
-        "locking": locking,
-        "pixels": float(total.n),
-    }
 
 
 def _data_worker_init(worker_id: int) -> None:
@@ -665,87 +442,3 @@ class Trainer:
         return last
 
 
-# ----------------------------------------------------------------------------- export
-
-
-def export_weights(ckpt: str | Path, out: str | Path, dtype: torch.dtype = torch.float16) -> str:
-    """Write the weights of a training checkpoint as a shippable file in the reference format.
-
-    The output is ``{'epoch', 'model', 'optimizer': None, 'cfnet': {...}}`` with ``module.`` keys and
-    floating-point tensors cast to ``dtype`` (fp16: ~46 MB); ``model.checkpoint.load_checkpoint`` and
-    the reference's ``load_state_dict(ckpt['model'])`` both read it. ``cfnet`` records the activation,
-    the training max disparity, the step and the recipe name. Returns the file's weights id.
-    """
-    from model.cfnet import CFNet
-
-    ck = load_checkpoint(ckpt, map_location="cpu")
-    state = ck.extra.get("trainer", {}) if isinstance(ck.extra.get("trainer"), dict) else {}
-    activation: Activation = state.get("activation", "mish")
-    maxdisp = int(state.get("max_disparity", 256))
-    net = CFNet(CFNetConfig(max_disparity=maxdisp, activation=activation))
-    load_into(net, ck.state_dict)
-    meta = {
-        "activation": activation,
-        "trained_max_disparity": maxdisp,
-        "step": int(state.get("step", 0)),
-        "recipe": state.get("config", {}).get("name", "unknown"),
-        "source_weights_id": ck.weights_id,
-    }
-    wid = save_checkpoint(out, net, optimizer=None, epoch=ck.epoch or 0, extra={"cfnet": meta}, dtype=dtype)
-    logger.info("exported %s -> %s (%s, weights id %s)", ckpt, out, dtype, wid)
-    return wid
-
-
-# ----------------------------------------------------------------------------- CLI
-
-
-def _setup_logging() -> None:
-    logging.basicConfig(
-        level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stdout
-    )
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of ``python -m model.train``."""
-    args_in = list(sys.argv[1:] if argv is None else argv)
-    _setup_logging()
-    if args_in and args_in[0] == "export":
-        p = argparse.ArgumentParser(prog="python -m model.train export", description=export_weights.__doc__)
-        p.add_argument("--ckpt", required=True, help="training checkpoint (checkpoint_XXXXXX.ckpt)")
-        p.add_argument("--out", required=True, help="output file, e.g. weights/cfnet_synthetic.fp16.pt")
-        p.add_argument("--dtype", choices=["fp16", "bf16", "fp32"], default="fp16")
-        a = p.parse_args(args_in[1:])
-        dt = {"fp16": torch.float16, "bf16": torch.bfloat16, "fp32": torch.float32}[a.dtype]
-        wid = export_weights(a.ckpt, a.out, dt)
-        sys.stdout.write(f"{a.out}: weights id {wid}, {os.path.getsize(a.out) / 1e6:.1f} MB\n")
-        return 0
-    p = argparse.ArgumentParser(
-        prog="python -m model.train", description="Train CFNet (see docs/training.md)."
-    )
-    p.add_argument("--config", help="YAML recipe (configs/*.yaml)")
-    p.add_argument("--resume", help="'auto' (latest checkpoint of the run) or a checkpoint path")
-    p.add_argument("overrides", nargs="*", help="key=value config overrides (dotted keys, YAML values)")
-    a = p.parse_args(args_in)
-    if os.environ.get("OMP_WAIT_POLICY", "").upper() != "PASSIVE":
-        # measured on 2 cores with one data worker: 15 s a step with spinning OpenMP threads, 2.2 s without
-        logger.warning("OMP_WAIT_POLICY is not PASSIVE: spinning OpenMP threads starve the data workers")
-    cfg = load_config(a.config, a.overrides)
-    trainer = Trainer(cfg, resume=a.resume)
-    logger.info(
-        "run %s: %d steps, batch %d, max disparity %d, %s, device %s, %d threads, %d workers -> %s",
-        cfg.name,
-        trainer.total_steps,
-        cfg.batch_size,
-        cfg.max_disparity,
-        trainer.activation,
-        cfg.device,
-        cfg.num_threads,
-        cfg.num_workers,
-        trainer.run_dir,
-    )
-    trainer.fit()
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
