@@ -137,7 +137,7 @@ class SyntheticConfig:
             raise ValueError(f"supersample must be in [1, 64], got {self.supersample}")
         if self.jpeg_mode not in ("independent", "paired"):
             raise ValueError(f"jpeg_mode must be 'independent' or 'paired', got {self.jpeg_mode!r}")
-        from model.data.photos import normalize_sources
+        from model.data.photo_sources import normalize_sources
 
         # a YAML list becomes the validated tuple (unknown names fail here, not in a data worker)
         object.__setattr__(self, "photo_sources", normalize_sources(self.photo_sources))
