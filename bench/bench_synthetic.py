@@ -1,4 +1,4 @@
-"""Render times of the synthetic stereo generator, both pixel modes (model/data/synthetic.py).
+"""Render times of the synthetic stereo generator, both pixel modes (model/data/synthetic/).
 
     python bench/bench_synthetic.py                      # 128x256 and 256x512, point and area S = 2, 4, 8
     python bench/bench_synthetic.py --sizes 128x256 --scenes 20 --supersample 4
