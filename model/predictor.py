@@ -35,7 +35,7 @@ from model.checkpoint import load_checkpoint, load_into
 from model.config import Activation, CFNetConfig
 from model.cuda_runner import BatchRunner
 from model.fast import optimize_for_inference
-from model.precision import cpu_bf16_kernels, cpu_bf16_native, cpu_isa_summary
+from model.precision import resolve_precision
 from model.preprocess import MIN_SIDE, crop_top_right, pad_top_right, padded_size, to_normalized_tensor
 
 logger = logging.getLogger(__name__)
@@ -321,40 +321,6 @@ class Predictor:
             Prediction(*[crop_top_right(m[i], pad).numpy().astype(np.float32, copy=False) for m in maps])
             for i, pad in enumerate(pads)
         ]
-
-
-def resolve_precision(asked: str, device: str, force: bool = False) -> tuple[str, str | None]:
-    """The precision a predictor runs in on ``device``, and a note when it is not the one asked for.
-
-    * fp32 and fp16 run as asked (fp16 is refused on a CPU by :class:`PredictorConfig`);
-    * bf16 on a CPU runs only where the CPU has AMX or AVX-512-BF16: elsewhere oneDNN emulates it
-      with conversions around fp32 arithmetic, slower than fp32, so fp32 runs instead, unless
-      ``force``; forced on a CPU where oneDNN has no bf16 convolution at all (AVX2 only, or
-      ``ONEDNN_MAX_CPU_ISA=AVX2``) it raises ``ValueError`` here, at start-up, instead of failing
-      every forward; bf16 on a GPU runs where CUDA supports it;
-    * auto is bf16 where the device runs it natively (AMX / AVX-512-BF16 CPUs, bf16 GPUs), else fp32.
-      On an AMX CPU the bf16 fast path is 1.8-2.3× faster than the fp32 one at the motorcycle EPE
-      of fp32 within a few hundredths of a pixel (README, "Speed on the CPU, and bf16 on CPUs with
-      AMX"); fp32 stays the default because conformance is defined in fp32.
-    """
-    if asked in ("fp32", "fp16"):
-        return asked, None
-    on_gpu = torch.device(device).type == "cuda"
-    native = bool(torch.cuda.is_bf16_supported()) if on_gpu else cpu_bf16_native()
-    if asked == "auto":
-        return ("bf16", None) if native else ("fp32", f"precision auto: no native bf16 on {device}, running fp32")
-    if force and not native and not on_gpu and not cpu_bf16_kernels():
-        raise ValueError(
-            f"precision bf16 is forced, but oneDNN has no bf16 convolution on this CPU ({cpu_isa_summary()}): it "
-            "needs AVX-512 (BW, VL, DQ), AVX-NE-CONVERT or AMX. Run fp32 (or auto) here, or unset force_precision"
-        )
-    if native or force:
-        note = None if native else f"bf16 forced on {device} without native support ({cpu_isa_summary()}): emulated"
-        return "bf16", note
-    return "fp32", (
-        f"precision bf16 asked for, but this CPU has no AMX or AVX-512-BF16 ({cpu_isa_summary()}): emulated bf16 "
-        "is slower than fp32, so fp32 runs (force_precision to insist)"
-    )
 
 
 class PendingPredictions(Protocol):
