@@ -18,10 +18,7 @@ from model.data.datasets import (
     SceneFlowDataset,
     StereoDataset,
     SyntheticDataset,
-    TrainStream,
     build_dataset,
-    collate_samples,
-    sample_to_tensors,
 )
 from model.data.io import (
     read_disparity,
@@ -32,6 +29,7 @@ from model.data.io import (
     write_kitti_disparity,
     write_pfm,
 )
+from model.data.stream import TrainStream, collate_samples, sample_to_tensors
 from model.data.synthetic import SyntheticConfig, SyntheticScene, generate_scene
 from model.data.types import StereoSample
 

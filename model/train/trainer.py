@@ -49,7 +49,8 @@ from tqdm import tqdm
 
 from model.checkpoint import load_checkpoint, load_into, save_checkpoint
 from model.config import Activation, CFNetConfig
-from model.data.datasets import TrainStream, build_dataset, collate_samples
+from model.data.datasets import build_dataset
+from model.data.stream import TrainStream, collate_samples
 from model.losses import REFERENCE_WEIGHTS, cfnet_loss_terms, subpixel_loss
 from model.precision import cpu_bf16_native, cpu_isa_summary
 from model.preprocess import to_normalized_tensor

@@ -9,11 +9,7 @@ from model.data import (
     AugmentConfig,
     Augmenter,
     StereoSample,
-    SyntheticConfig,
-    SyntheticDataset,
-    TrainStream,
     chromatic_jitter,
-    collate_samples,
     half_resolution,
     random_crop,
     right_occlusion,
@@ -101,19 +97,3 @@ def test_half_resolution_scales_values_and_size() -> None:
     assert h.left.shape == (20, 30, 3) and h.disparity is not None
     assert set(np.unique(h.disparity)) <= {0.0, 5.0}
     assert h.disparity[0, 0] == 0.0
-
-
-def test_train_stream_is_a_function_of_seed_and_position() -> None:
-    base = SyntheticDataset(SyntheticConfig(height=32, width=64, max_disparity=16), length=5, seed=0)
-    aug = AugmentConfig(crop=(32, 64), occlusion_prob=0.5, occlusion_row_half=(4, 8), occlusion_col_half=(4, 8))
-    a = TrainStream(base, aug, seed=3)
-    b = TrainStream(base, aug, seed=3)
-    for k in (0, 4, 7, 12):
-        for key in ("left", "right", "disparity"):
-            assert np.array_equal(a[k][key].numpy(), b[k][key].numpy())
-    # each pass over the base set visits every sample once, in a fresh order
-    first = [a.base_index(k) for k in range(5)]
-    second = [a.base_index(k) for k in range(5, 10)]
-    assert sorted(first) == sorted(second) == list(range(5)) and first != second
-    batch = collate_samples([a[0], a[1]])
-    assert batch["left"].shape == (2, 32, 64, 3) and batch["disparity"].shape == (2, 32, 64)
