@@ -22,7 +22,7 @@
 # GPU_CHECK_INSTALL=always installs the carried wheels even when nothing is missing.
 #
 # Issue 14's TensorRT section: bench/gpu_trt.sh, when present, runs last (GPU_TRT_JSON names the
-# file for its JSON results; see bench/gpu_check.py).
+# file for its JSON results; see bench/gpucheck/sections/external.py).
 set -u
 cd "$(dirname "$0")/.."
 
