@@ -18,7 +18,8 @@ What a run does:
   by :func:`model.checkpoint.save_checkpoint`, with our trainer state (step, RNG states, scaler,
   activation, config) in an extra ``trainer`` entry, every ``checkpoint_minutes``, at the end and on
   SIGTERM/SIGINT;
-* CPU or CUDA from ``device`` (autocast bf16/fp16 on CUDA, bf16 on CPUs), ``num_threads`` intra-op
+* CPU or CUDA from ``device`` (autocast bf16/fp16 on CUDA, bf16 on CPUs where it is native, else
+  fp32), ``num_threads`` intra-op
   threads; an optional real-image ``monitor`` set scored and logged now and then.
 
 The configuration is :mod:`model.train.config`, the command line :mod:`model.train.cli`.
@@ -140,10 +141,14 @@ class Trainer:
         self.monitor_set = build_dataset(cfg.monitor) if cfg.monitor else None
         self.autocast_dtype = _autocast_dtype(self.device, cfg.precision)
         if self.device.type == "cpu" and self.autocast_dtype is not None and not cpu_bf16_native():
+            # emulated bf16 is slower than fp32 and rounds more: only where the CPU multiplies bf16
+            # itself (the predictor's policy too); the run's numbers then are fp32's
             logger.warning(
-                "precision bf16 on a CPU without AMX or AVX-512-BF16 (%s): emulated, slower than fp32",
+                "precision bf16 asked for, but this CPU has no AMX or AVX-512-BF16 (%s): emulated bf16 is "
+                "slower than fp32, so the run trains in fp32",
                 cpu_isa_summary(),
             )
+            self.autocast_dtype = None
         n = len(self.train_set)
         self.samples_per_epoch = n
         if cfg.max_steps is not None:

@@ -78,9 +78,13 @@ def test_relu_to_mish_switch_keeps_weights(tmp_path: Path) -> None:
         assert torch.equal(v, before[k])
 
 
-def test_cpu_bf16_autocast_and_monitor_are_logged(tmp_path: Path) -> None:
+def test_cpu_bf16_autocast_and_monitor_are_logged(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """bf16 autocast where the CPU runs bf16 natively; elsewhere (AVX2 only, or oneDNN capped below
+    bf16, which this test sets where the CPU has it, so both branches run on every CPU kind in
+    turn) the run trains in fp32, with a warning. The monitor is logged either way."""
     import json
 
+    from model.precision import cpu_bf16_native
     from model.train.trainer import _autocast_dtype
 
     assert _autocast_dtype(torch.device("cpu"), "bf16") is torch.bfloat16
@@ -88,14 +92,18 @@ def test_cpu_bf16_autocast_and_monitor_are_logged(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="fp16 needs CUDA"):
         _autocast_dtype(torch.device("cpu"), "fp16")
     torch.set_num_threads(1)
-    tr = Trainer(
-        tiny_config(tmp_path, max_steps=2, precision="bf16", monitor=dict(TINY), monitor_every=2, val=None)
-    )
-    loss, terms = tr.train_step(next(tr._loader()))
-    assert np.isfinite(loss) and len(terms) == 9
-    # master weights and Adam state stay fp32 under autocast
-    assert all(p.dtype == torch.float32 for p in tr.net.parameters())
+    if cpu_bf16_native():
+        tr = Trainer(tiny_config(tmp_path / "native", max_steps=1, precision="bf16", val=None))
+        assert tr.autocast_dtype is torch.bfloat16
+        loss, terms = tr.train_step(next(tr._loader()))
+        assert np.isfinite(loss) and len(terms) == 9
+        # master weights and Adam state stay fp32 under autocast
+        assert all(p.dtype == torch.float32 for p in tr.net.parameters())
+    monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "AVX2")
+    tr = Trainer(tiny_config(tmp_path, max_steps=2, precision="bf16", monitor=dict(TINY), monitor_every=2, val=None))
+    assert tr.autocast_dtype is None  # not native: fp32
     tr.fit()
+    assert all(p.dtype == torch.float32 for p in tr.net.parameters())
     records = [json.loads(line) for line in (tr.run_dir / "metrics.jsonl").read_text().splitlines()]
     monitors = [r for r in records if "monitor" in r]
     assert len(monitors) == 1 and monitors[0]["step"] == 2
