@@ -16,7 +16,7 @@ from service.ros2.bridge import ConnectionState, Job, ServiceBridge
 from service.ros2.config import ServiceConfig
 from tests.ros2.support import TcpProxy, wait_for
 from tests.service.helpers import ServiceProcess
-from tests.service.test_grpc_behaviour import fake_server, pair
+from tests.service.fakes import fake_server, pair
 
 
 class Recorder:
