@@ -272,18 +272,33 @@ async def _unary(args: argparse.Namespace, items: Iterator[Item]) -> AsyncIterat
 
 
 async def _stream(args: argparse.Namespace, items: Iterator[Item]) -> AsyncIterator[tuple[Item, StereoResult, float]]:
-    """One StreamPredict call; latency from sending a frame to receiving its answer."""
+    """One StreamPredict call; latency from sending a frame to receiving its answer.
+
+    grpc.aio cancels a call whose request iterator raised, and reports a bare CancelledError:
+    the reader's own error (a bag that cannot be read, a missing topic) is raised instead."""
     sent: deque[tuple[Item, float]] = deque()
+    failed: list[Exception] = []
 
     async def frames() -> AsyncIterator[Frame]:
-        async for item in _aitems(items):
-            sent.append((item, time.perf_counter()))
-            yield item.frame
+        try:
+            async for item in _aitems(items):
+                sent.append((item, time.perf_counter()))
+                yield item.frame
+        except Exception as exc:
+            failed.append(exc)
+            raise
 
     async with grpc_client(args) as client:
-        async for result in client.stream_predict(frames()):
-            item, t0 = sent.popleft()
-            yield item, result, time.perf_counter() - t0
+        try:
+            async for result in client.stream_predict(frames()):
+                item, t0 = sent.popleft()
+                yield item, result, time.perf_counter() - t0
+        except (asyncio.CancelledError, StereoClientError):
+            if failed:
+                raise failed[0] from None
+            raise
+        if failed:
+            raise failed[0]
 
 
 async def run(args: argparse.Namespace) -> Summary:

@@ -115,12 +115,14 @@ def _write_bag(
     infos: str | None = "after",
     without_info: frozenset[int] = frozenset(),
     info_offset_ns: int = 0,
+    cx_right: float = 64.0,
 ) -> None:
     """A stereo bag as a camera driver writes one: per frame the left and right image (the right
     stamped up to 1 µs·i later) and, unless ``infos`` is None, each camera's CameraInfo at its
     image's stamp (+ ``info_offset_ns``), ``"before"`` or ``"after"`` the images; no info for
     frames in ``without_info``.
-    ``focal`` may change per frame (a zoom), to show each pair gets the info of its own stamp."""
+    ``focal`` may change per frame (a zoom), to show each pair gets the info of its own stamp;
+    the left principal point is at x = 64 px, the right one at ``cx_right``."""
     store = get_typestore(Stores.ROS2_HUMBLE)
     t = store.types
     focals = focal if isinstance(focal, list) else [focal] * len(stamps)
@@ -136,10 +138,11 @@ def _write_bag(
 
         def info(side: str, ns: int, f: float) -> tuple[str, int, bytes]:
             tx = 0.0 if side == "left" else -f * baseline
+            cx = 64.0 if side == "left" else cx_right
             message = t["sensor_msgs/msg/CameraInfo"](
                 header=header(ns, f"{side}_optical"), height=64, width=128,
-                distortion_model="plumb_bob", d=np.zeros(5), k=np.array([f, 0, 64, 0, f, 32, 0, 0, 1.0]),
-                r=np.eye(3).ravel(), p=np.array([f, 0, 64, tx, 0, f, 32, 0, 0, 0, 1.0, 0]),
+                distortion_model="plumb_bob", d=np.zeros(5), k=np.array([f, 0, cx, 0, f, 32, 0, 0, 1.0]),
+                r=np.eye(3).ravel(), p=np.array([f, 0, cx, tx, 0, f, 32, 0, 0, 0, 1.0, 0]),
                 binning_x=0, binning_y=0,
                 roi=t["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False),
             )  # fmt: skip
@@ -259,3 +262,94 @@ def test_bag_pairs_wait_for_their_own_camera_info(tmp_path: Path, caplog: pytest
         got = list(read_stereo_pairs(tmp_path / "late", LEFT, RIGHT, LEFT_INFO, RIGHT_INFO, max_dt_s=0.001))
     assert [(p.focal_px, p.baseline_m) for p in got] == [(None, None)] * 4
     assert any("4 of 4 pair(s) had no CameraInfo" in r.getMessage() for r in caplog.records)
+
+
+def test_cli_bag_disparity_follows_the_node_conventions(server: ServiceProcess, tmp_path: Path) -> None:
+    """A rig whose principal points differ (cx_l - cx_r = -7.5 px): the output bag's
+    DisparityImage is the service's map minus cx_l - cx_r, its range shifted the same way and
+    delta_d the float32 step over it, as the ROS 2 node publishes it (stereo_msgs' convention)."""
+    stamps = [STAMP0 + i * 100_000_000 for i in range(2)]
+    _write_bag(tmp_path / "run", StoragePlugin.MCAP, stamps, focal=700.0, baseline=0.54, cx_right=71.5)
+    done = _bag_cli(server, tmp_path / "run", tmp_path / "out", "--left-info-topic", LEFT_INFO,
+                    "--right-info-topic", RIGHT_INFO)  # fmt: skip
+    assert done.returncode == 0, done.stdout + done.stderr
+    written = _read_bag(tmp_path / "out")["/cfnet/disparity"]
+    assert len(written) == 2
+    for i, (_, disparity) in enumerate(written):
+        d = np.frombuffer(disparity.image.data.tobytes(), "<f4").reshape(64, 128)
+        network = pair(300 + i)[0][..., 0].astype(np.float32)  # the fake model's answer
+        assert np.array_equal(d, network + np.float32(7.5))
+        assert (disparity.min_disparity, disparity.max_disparity) == (7.5, 71.5)
+        assert disparity.delta_d == np.spacing(np.float32(71.5))
+    # Without CameraInfo the camera is unknown: no shift, the network's range.
+    done = _bag_cli(server, tmp_path / "run", tmp_path / "plain")
+    assert done.returncode == 0, done.stdout + done.stderr
+    (_, first), _ = _read_bag(tmp_path / "plain")["/cfnet/disparity"]
+    assert (first.min_disparity, first.max_disparity, first.delta_d) == (0.0, 64.0, np.spacing(np.float32(64.0)))
+    d = np.frombuffer(first.image.data.tobytes(), "<f4").reshape(64, 128)
+    assert np.array_equal(d, pair(300)[0][..., 0].astype(np.float32))
+
+
+def test_bag_pairs_carry_the_principal_point_offset(tmp_path: Path) -> None:
+    from service.client.bag import read_stereo_pairs
+
+    stamps = [STAMP0 + i * 100_000_000 for i in range(3)]
+    _write_bag(tmp_path / "run", StoragePlugin.SQLITE3, stamps, 700.0, 0.54, without_info=frozenset({1}), cx_right=60.0)
+    got = list(read_stereo_pairs(tmp_path / "run", LEFT, RIGHT, LEFT_INFO, RIGHT_INFO))
+    assert [p.doffs for p in got] == [4.0, 0.0, 4.0]  # unknown camera (no CameraInfo): no shift
+    got = list(read_stereo_pairs(tmp_path / "run", LEFT, RIGHT))
+    assert [p.doffs for p in got] == [0.0] * 3
+
+
+@pytest.mark.parametrize("storage", [StoragePlugin.MCAP, StoragePlugin.SQLITE3])
+def test_a_rosbag2_folder_named_dot_bag_is_read(tmp_path: Path, storage: StoragePlugin) -> None:
+    """rosbags takes every path ending in .bag for a ROS 1 bag file; the client tells a rosbag2
+    recording by its metadata.yaml, whatever the folder's name."""
+    from service.client.bag import read_stereo_pairs
+
+    stamps = [STAMP0 + i * 100_000_000 for i in range(2)]
+    _write_bag(tmp_path / "run.bag", storage, stamps, 700.0, 0.54)
+    got = list(read_stereo_pairs(tmp_path / "run.bag", LEFT, RIGHT, LEFT_INFO, RIGHT_INFO))
+    assert [p.stamp_ns for p in got] == stamps and [p.focal_px for p in got] == [700.0, 700.0]
+    assert np.array_equal(got[0].left, pair(300)[0])
+
+
+def test_bags_that_cannot_be_read_say_why(tmp_path: Path) -> None:
+    from service.client.bag import BagError, read_stereo_pairs
+
+    def error(path: Path) -> str:
+        with pytest.raises(BagError) as caught:
+            list(read_stereo_pairs(path, LEFT, RIGHT))
+        assert isinstance(caught.value, ValueError)
+        return str(caught.value)
+
+    stamps = [STAMP0]
+    _write_bag(tmp_path / "run", StoragePlugin.MCAP, stamps, 700.0, 0.54)
+    (mcap,) = (tmp_path / "run").glob("*.mcap")
+    assert "one file of a rosbag2 recording: give its folder" in error(mcap)
+    (tmp_path / "run" / "metadata.yaml").unlink()
+    message = error(tmp_path / "run")
+    assert "without metadata.yaml" in message and mcap.name in message and "ros2 bag reindex" in message
+    (tmp_path / "empty").mkdir()
+    assert "a folder without metadata.yaml, not a rosbag2 recording" in error(tmp_path / "empty")
+    assert "no such bag" in error(tmp_path / "missing")
+    (tmp_path / "broken").mkdir()
+    (tmp_path / "broken" / "metadata.yaml").write_text("rosbag2_bagfile_information: {version: 9}\n")
+    assert "not a readable bag" in error(tmp_path / "broken")
+    (tmp_path / "ros1.bag").write_bytes(b"#ROSBAG V2.0\n truncated")
+    assert "not a readable bag" in error(tmp_path / "ros1.bag")
+
+
+@pytest.mark.parametrize("transport", ["grpc-stream", "grpc-unary"])
+def test_cli_reports_a_bag_it_cannot_read_and_exits_2(server: ServiceProcess, tmp_path: Path, transport: str) -> None:
+    """The reader's own error and exit status 2, not grpc.aio's bare CancelledError (the stream
+    is cancelled when its request iterator fails) and exit 1."""
+    _write_bag(tmp_path / "run", StoragePlugin.MCAP, [STAMP0], 700.0, 0.54)
+    done = cli(server, "--bag", str(tmp_path / "run"), "--left-topic", "/nope", "--right-topic", RIGHT,
+               "--transport", transport)  # fmt: skip
+    assert done.returncode == 2, done.stdout + done.stderr
+    assert "no topic(s) ['/nope']" in done.stderr and "CancelledError" not in done.stderr, done.stderr
+    (tmp_path / "run" / "metadata.yaml").write_text("not: [a, bag\n")
+    done = cli(server, "--bag", str(tmp_path / "run"), "--left-topic", LEFT, "--right-topic", RIGHT,
+               "--transport", transport)  # fmt: skip
+    assert done.returncode == 2 and "not a readable bag" in done.stderr, done.stdout + done.stderr

@@ -1,6 +1,6 @@
 """Client pieces without a server: TLS settings and their errors, certificate dates, how TLS
-library messages map to causes, the service config (balancing, retries), targets, and that the
-client package imports nothing of the server."""
+library messages map to causes, the service config (balancing, retries), targets, how requests
+are encoded and answers read, and that the client package imports nothing of the server."""
 
 from __future__ import annotations
 
@@ -11,11 +11,21 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 import grpc
+import numpy as np
 import pytest
 
-from service.client import HttpStereoClient, StereoClient, TlsConfig, TlsConfigError
-from service.client.grpc_client import channel_options, service_config, target_host
+from service.client import Frame, HttpStereoClient, StereoClient, TlsConfig, TlsConfigError
+from service.client.grpc_client import (
+    _serialize,
+    channel_options,
+    frame_message,
+    request_bytes,
+    result_from_message,
+    service_config,
+    target_host,
+)
 from service.client.tls import cause_of, certificate_validity
+from service.stubs import pb
 from tests.conftest import require_system
 from tests.service.client_support import OPENSSL, FleetCerts, make_fleet_certs
 from tests.service.helpers import REPO
@@ -178,6 +188,61 @@ def test_the_client_package_imports_nothing_of_the_server() -> None:
     done = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == "[]", done.stdout
+
+
+# ----------------------------------------------------------------------------- requests and answers
+
+
+_IMAGES = {
+    "rgb": np.arange(5 * 7 * 3, dtype=np.uint8).reshape(5, 7, 3),
+    "gray": np.arange(4 * 6, dtype=np.uint8).reshape(4, 6),
+    "rgba": np.arange(64 * 96 * 4, dtype=np.uint32).astype(np.uint8).reshape(64, 96, 4),
+    "strided": np.arange(6 * 8 * 3, dtype=np.uint8).reshape(6, 8, 3)[:, ::2],
+    "empty": np.zeros((0, 4, 3), dtype=np.uint8),
+    "png": b"\x89PNG\r\n\x1a\n not decoded by the client",
+    "no_bytes": b"",
+}
+
+
+@pytest.mark.parametrize("left, right", [("rgb", "rgb"), ("gray", "png"), ("rgba", "strided"), ("empty", "no_bytes")])
+@pytest.mark.parametrize(
+    "extra", [{}, {"frame_id": "x" * 300, "focal_px": 500, "baseline_m": 0.1}, {"max_uncertainty": 0.0, "timeout_s": 2}]
+)
+@pytest.mark.parametrize("skip_stale", [False, True])
+def test_requests_are_the_bytes_protobuf_serialises(left: str, right: str, extra: dict, skip_stale: bool) -> None:
+    """request_bytes writes each image once into the request, and gives the very bytes protobuf
+    serialises for the message built the plain way (constructors, as the client did before)."""
+    frame = Frame(_IMAGES[left], _IMAGES[right], skip_stale=skip_stale, **extra)
+    policy = pb.SKIP_POLICY_SKIP_STALE if skip_stale else pb.SKIP_POLICY_NEVER
+    for cls, fields in ((pb.PredictRequest, {}), (pb.PredictSequenceRequest, {}),
+                        (pb.StreamPredictRequest, {"skip_policy": policy})):  # fmt: skip
+        plain = cls(frame=frame_message(frame), **fields)  # the copies the client used to make
+        in_place = cls(**fields)
+        frame_message(frame, in_place.frame)
+        assert in_place == plain
+        assert request_bytes(cls, frame, **fields) == plain.SerializeToString()
+        assert _serialize(plain) == plain.SerializeToString()
+
+
+def test_requests_refuse_what_the_service_would() -> None:
+    for bad, match in ((np.zeros((4, 4, 3), np.float32), "uint8"), (np.zeros((2, 2, 2, 2), np.uint8), "shape")):
+        with pytest.raises(ValueError, match=match):
+            request_bytes(pb.PredictRequest, Frame(bad, bad))
+        with pytest.raises(ValueError, match=match):
+            frame_message(Frame(bad, bad))
+
+
+def test_answers_are_views_of_their_maps() -> None:
+    disparity = np.arange(12, dtype="<f4").reshape(3, 4)
+    message = pb.FrameResult(frame_id="7", status=pb.FRAME_STATUS_OK)
+    message.disparity.height, message.disparity.width, message.disparity.data = 3, 4, disparity.tobytes()
+    message.uncertainty.height, message.uncertainty.width, message.uncertainty.data = 3, 4, (disparity / 2).tobytes()
+    result = result_from_message(message)
+    assert np.array_equal(result.disparity, disparity) and np.array_equal(result.uncertainty, disparity / 2)
+    assert result.disparity is not None and not result.disparity.flags.writeable and result.depth is None
+    message.uncertainty.width = 5
+    with pytest.raises(ValueError, match="map of 3x5 needs 60 bytes, got 48"):
+        result_from_message(message)
 
 
 # ----------------------------------------------------------------------------- grpc.aio's lost stream status
