@@ -1,6 +1,6 @@
 """What the ROS 2 node adds per frame, against a service that answers at once.
 
-    python bench/bench_ros2.py [--frames 60] [--height 480 --width 640] [--json out.json]
+    python bench/bench_ros2.py [--frames 100] [--repeat 3] [--height 480 --width 640] [--json out.json]
 
 A stand-in service (this script with ``--fake-service``, its own process) answers every
 StreamPredict frame at once with precomputed 640×480 maps, so the service's own time is ~0. The
@@ -8,17 +8,26 @@ node runs as ``python -m service.ros2`` (its own process), and this process play
 camera (rgb8 images + camera_info, lock-step: the next pair after the last output arrived) and
 subscribes to the outputs. Per frame it reports:
 
-* the node's own stage timings from ``/diagnostics`` (p50/p90 ms): converting the two images,
-  making the outputs (depth, cloud, messages), publishing them; and the round trip to the
-  service (gRPC both ways plus the stand-in's parse and answer);
-* the node process's CPU time per frame (every thread: executor, gRPC, DDS), from /proc;
+* the node process's CPU time (every thread), and where it goes, from ``/proc/<pid>/task`` and
+  the node's own CPU counters in ``/diagnostics`` (``cpu_*_s``):
+
+  - **node**: the node's own Python and numpy: the executor's callbacks (convert the images,
+    pair, hand over) and making the outputs (adjusted disparity, depth, cloud, messages);
+  - **rclpy/DDS**: rclpy's executor and its taking of the inputs (the executor thread minus the
+    callbacks), ``Publisher.publish`` (rclpy's C conversion, Fast DDS's serialisation and
+    transport) and Fast DDS's own threads;
+  - **gRPC**: the client's thread (requests, answers, protobuf, grpc.aio) and gRPC's threads;
+
+* the node's stage wall times (p50 ms) and the round trip to the service;
 * end-to-end latency: the left image published -> the last output received here;
 * with a slow stand-in (``--slow-s``, 0.5 s), the executor's callbacks (p50/p90/max ms) while
   service calls are in flight: they never wait for the service.
 
-Scenarios: all four outputs subscribed, or disparity + uncertainty only; Fast DDS over shared
-memory (its default for local peers) or over UDP on loopback (the tests' profile). Everything
-stays on 127.0.0.1 (discovery by unicast to 127.0.0.1, no multicast) in a domain of its own.
+Scenarios over Fast DDS shared memory (its default for local peers): disparity only, disparity +
+uncertainty, all four outputs; and all four over UDP on loopback (the tests' profile). With
+``--repeat N`` each runs N times and the table shows medians. Everything stays on 127.0.0.1
+(discovery by unicast to 127.0.0.1, no multicast) in a domain of its own. ``--node-repo`` runs
+another checkout's node (a before/after comparison on the same machine and load).
 """
 
 from __future__ import annotations
@@ -28,6 +37,7 @@ import asyncio
 import json
 import os
 import platform
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -40,6 +50,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+import tests.ros2.support as support  # noqa: E402
 from tests.ros2.support import (  # noqa: E402
     FASTDDS_XML,
     Harness,
@@ -146,17 +157,39 @@ class StandIn:
 
 # ----------------------------------------------------------------------------- one scenario
 
+#: The node's output configurations: (name, outputs subscribed).
+CONFIGS = (
+    ("disparity", ("disparity",)),
+    ("disparity_uncertainty", ("disparity", "uncertainty")),
+    ("all", ("disparity", "uncertainty", "depth", "points2")),
+)
+#: Threads of other libraries, by the name they give themselves (comm).
+GRPC_THREADS = ("event_engine", "grpc_global_tim", "lifeguard", "resolver-execut", "default-execut")
+
 
 def cpu_seconds(pid: int) -> float:
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def thread_cpu(pid: int) -> dict[int, tuple[str, float]]:
+    """CPU seconds of each thread of ``pid``: tid -> (name, seconds)."""
+    out = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            stat = (task / "stat").read_text()
+        except OSError:  # the thread ended meanwhile
+            continue
+        comm = stat[stat.index("(") + 1 : stat.rindex(")")]
+        fields = stat.rsplit(")", 1)[1].split()
+        out[int(task.name)] = (comm, (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK"))
+    return out
+
+
 def scenario(harness: Harness, env: dict[str, str], tmp: Path, name: str, target: str, outputs: tuple[str, ...],
              frames: int, height: int, width: int) -> dict[str, Any]:  # fmt: skip
     namespace = f"/bench/{name}"
-    node = NodeProcess(namespace, {"target": target, "plaintext": True, "diagnostics_period": 0.5}, env,
-                       tmp / f"{name}.log")  # fmt: skip
+    node = NodeProcess(namespace, {"target": target, "plaintext": True}, env, tmp / f"{name}.log")
     cam = harness.camera(namespace, outputs=outputs)
     try:
         wait_for(lambda: cam.matched() and harness.status(node.fqn).get("connection") == "connected", 120,
@@ -185,33 +218,71 @@ def scenario(harness: Harness, env: dict[str, str], tmp: Path, name: str, target
         code = node.stop()
     assert code == 0, node.log()
     lat = np.asarray(latencies) * 1e3
-    cpu = (end["process"] - start["process"]) / frames
 
     def per_frame(role: str) -> float:
-        return (float(end["status"][f"cpu_{role}_s"]) - float(start["status"][f"cpu_{role}_s"])) / frames * 1e3
+        key = f"cpu_{role}_s"
+        if key not in end["status"]:  # a node without this counter (--node-repo)
+            return float("nan")
+        return (float(end["status"][key]) - float(start["status"][key])) / frames * 1e3
 
-    row = {
-        "scenario": name, "frames": frames, "node_cpu_ms_per_frame": cpu * 1e3,
+    row: dict[str, Any] = {
+        "scenario": name, "frames": frames, "node_cpu_ms": (end["process"] - start["process"]) / frames * 1e3,
         "end_to_end_p50_ms": float(np.percentile(lat, 50)), "end_to_end_p90_ms": float(np.percentile(lat, 90)),
     }  # fmt: skip
     for stage in ("convert", "outputs", "publish", "round_trip", "callback"):
         row[f"{stage}_p50_ms"] = float(status[f"{stage}_p50_ms"])
-        row[f"{stage}_p90_ms"] = float(status[f"{stage}_p90_ms"])
     row["callback_max_ms"] = float(status["callback_max_ms"])
-    row["node_adds_p50_ms"] = row["convert_p50_ms"] + row["outputs_p50_ms"] + row["publish_p50_ms"]
-    roles = {role: per_frame(role) for role in ("executor", "link", "publisher")}
-    roles["other"] = row["node_cpu_ms_per_frame"] - sum(roles.values())  # gRPC core, DDS, the rest
-    row["cpu_ms_per_frame_by_role"] = {k: round(v, 2) for k, v in roles.items()}
+    # CPU ms per frame by thread: the executor (main) thread, the node's two worker threads
+    # (their own counters), Fast DDS's and gRPC's threads (by name), the rest.
+    threads = {"executor_thread": 0.0, "python_threads": 0.0, "dds_threads": 0.0, "grpc_threads": 0.0, "other": 0.0}
+    for tid, (comm, cpu) in end["threads"].items():
+        used = (cpu - start["threads"].get(tid, (comm, 0.0))[1]) / frames * 1e3
+        if tid == node.proc.pid:
+            threads["executor_thread"] += used
+        elif comm == "python":
+            threads["python_threads"] += used
+        elif comm.startswith("dds."):
+            threads["dds_threads"] += used
+        elif comm.startswith(GRPC_THREADS):
+            threads["grpc_threads"] += used
+        else:
+            threads["other"] += used
+    roles = {role: per_frame(role) for role in ("executor", "link", "publisher", "outputs", "publish")}
+    # Other Python threads than the node's two: grpc.aio's poller.
+    grpc_python = threads["python_threads"] - roles["link"] - roles["publisher"]
+    row["cpu_ms"] = {
+        "callbacks": roles["executor"], "executor_rest": threads["executor_thread"] - roles["executor"],
+        "outputs": roles["outputs"], "publish": roles["publish"], "dds_threads": threads["dds_threads"],
+        "grpc_client_thread": roles["link"], "grpc_threads": threads["grpc_threads"] + grpc_python,
+        "other": threads["other"] + roles["publisher"] - roles["outputs"] - roles["publish"],
+    }  # fmt: skip
+    c = row["cpu_ms"]
+    row["node_ms"] = c["callbacks"] + c["outputs"]
+    row["rclpy_dds_ms"] = c["executor_rest"] + c["publish"] + c["dds_threads"]
+    row["grpc_ms"] = c["grpc_client_thread"] + c["grpc_threads"]
     return row
 
 
 def snapshot(harness: Harness, node: NodeProcess, frames_out: int) -> dict[str, Any]:
-    """The node's diagnostics once they count ``frames_out``, and its process CPU seconds then."""
+    """The node's diagnostics once they count ``frames_out``, and its CPU seconds then."""
     status = wait_for(
         lambda: (s := harness.status(node.fqn)).get("frames_out") == str(frames_out) and s, 60,
         lambda: f"frames_out != {frames_out}: {harness.status(node.fqn).get('frames_out')}",
     )  # fmt: skip
-    return {"status": status, "process": cpu_seconds(node.proc.pid)}
+    return {"status": status, "process": cpu_seconds(node.proc.pid), "threads": thread_cpu(node.proc.pid)}
+
+
+def median_row(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """The median of each number over repeated runs of one scenario."""
+    out: dict[str, Any] = {"scenario": rows[0]["scenario"], "runs": len(rows)}
+    for key, value in rows[0].items():
+        if isinstance(value, dict):
+            out[key] = {k: statistics.median(r[key][k] for r in rows) for k in value}
+        elif isinstance(value, int | float) and key != "frames":
+            out[key] = statistics.median(r[key] for r in rows)
+        elif key == "frames":
+            out[key] = value
+    return out
 
 
 def slow_service(harness: Harness, env: dict[str, str], tmp: Path, target: str, delay_s: float) -> dict[str, Any]:
@@ -252,10 +323,13 @@ def cpu_name() -> str:
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--frames", type=int, default=60)
+    p.add_argument("--frames", type=int, default=100)
+    p.add_argument("--repeat", type=int, default=1, help="runs of each scenario; the table shows medians")
     p.add_argument("--height", type=int, default=480)
     p.add_argument("--width", type=int, default=640)
     p.add_argument("--slow-s", type=float, default=0.5, help="the slow stand-in's answer time (0: skip)")
+    p.add_argument("--no-udp", action="store_true", help="skip the UDP loopback scenario")
+    p.add_argument("--node-repo", type=Path, help="run the node of this checkout (default: this one)")
     p.add_argument("--json", type=Path)
     p.add_argument("--fake-service", type=Path, help=argparse.SUPPRESS)
     p.add_argument("--delay-s", type=float, default=0.0, help=argparse.SUPPRESS)
@@ -263,50 +337,62 @@ def main() -> int:
     if args.fake_service is not None:
         asyncio.run(fake_service(args.fake_service, args.delay_s, args.height, args.width))
         return 0
+    if args.node_repo is not None:
+        support.REPO = args.node_repo.resolve()  # NodeProcess runs `python -m service.ros2` there
     tmp = Path(tempfile.mkdtemp(prefix="bench-ros2-"))
     (tmp / "shm.xml").write_text(SHM_XML)
-    rows, slow = [], None
+    load_before = os.getloadavg()
+    runs: dict[str, list[dict[str, Any]]] = {}
+    slow = None
     stand_in = StandIn(tmp, 0.0, args.height, args.width)
     slow_in = StandIn(tmp, args.slow_s, args.height, args.width) if args.slow_s > 0 else None
+    profiles = [("shm", tmp / "shm.xml")] + ([] if args.no_udp else [("udp", FASTDDS_XML)])
     try:
-        for profile, xml in (("shm", tmp / "shm.xml"), ("udp", FASTDDS_XML)):
+        for profile, xml in profiles:
             env = ros_environment(tmp)
             env.update(FASTRTPS_DEFAULT_PROFILES_FILE=str(xml), FASTDDS_DEFAULT_PROFILES_FILE=str(xml))
             os.environ.update(env)
             harness = Harness()
             try:
                 size = (args.frames, args.height, args.width)
-                every = ("disparity", "uncertainty", "depth", "points2")
-                rows.append(scenario(harness, env, tmp, f"{profile}_all", stand_in.target, every, *size))
-                if profile == "shm":
-                    maps = ("disparity", "uncertainty")
-                    rows.append(scenario(harness, env, tmp, "shm_disparity", stand_in.target, maps, *size))
-                    if slow_in is not None:
-                        slow = slow_service(harness, env, tmp, slow_in.target, args.slow_s)
+                configs = CONFIGS if profile == "shm" else CONFIGS[-1:]
+                for k in range(args.repeat):
+                    for config, outputs in configs:
+                        name = f"{profile}_{config}"
+                        row = scenario(harness, env, tmp, f"{name}_{k}", stand_in.target, outputs, *size)
+                        runs.setdefault(name, []).append({**row, "scenario": name})
+                if profile == "shm" and slow_in is not None:
+                    slow = slow_service(harness, env, tmp, slow_in.target, args.slow_s)
             finally:
                 harness.close()
     finally:
         stand_in.stop()
         if slow_in is not None:
             slow_in.stop()
-    print(f"ROS 2 node overhead per {args.width}x{args.height} frame ({args.frames} frames each, lock-step), "
-          f"{cpu_name()}, {os.cpu_count()} cores, Python {platform.python_version()}")  # fmt: skip
-    cols = [
-        "scenario", "convert_p50_ms", "outputs_p50_ms", "publish_p50_ms", "node_adds_p50_ms",
-        "node_cpu_ms_per_frame", "round_trip_p50_ms", "end_to_end_p50_ms", "end_to_end_p90_ms", "callback_max_ms",
-    ]  # fmt: skip
+    load_after = os.getloadavg()
+    rows = [median_row(r) for r in runs.values()]
+    load = f"load average {load_before[0]:.1f} at start, {load_after[0]:.1f} at end"
+    print(f"ROS 2 node per {args.width}x{args.height} frame ({args.frames} frames lock-step, median of {args.repeat} "
+          f"run(s)), {cpu_name()}, {os.cpu_count()} cores, {load}, Python {platform.python_version()}")  # fmt: skip
+    print("CPU ms per frame: node = callbacks + outputs (the node's Python and numpy); rclpy/DDS = executor and "
+          "take + publish + DDS threads; gRPC = client thread + gRPC threads")  # fmt: skip
+    cols = ["scenario", "node_cpu_ms", "node_ms", "rclpy_dds_ms", "grpc_ms", "round_trip_p50_ms",
+            "end_to_end_p50_ms", "end_to_end_p90_ms"]  # fmt: skip
     print(" | ".join(cols))
     for row in rows:
         print(" | ".join(row["scenario"] if c == "scenario" else f"{row[c]:.2f}" for c in cols))
     for row in rows:
-        print(f"{row['scenario']}: node CPU ms per frame by role: {row['cpu_ms_per_frame_by_role']}")
+        detail = ", ".join(f"{k} {v:.2f}" for k, v in row["cpu_ms"].items())
+        print(f"{row['scenario']}: CPU ms per frame: {detail}; wall p50: convert {row['convert_p50_ms']:.2f}, "
+              f"outputs {row['outputs_p50_ms']:.2f}, publish {row['publish_p50_ms']:.2f}")  # fmt: skip
     if slow is not None:
         print(f"slow service ({slow['service_s']} s a frame, 10 Hz camera): {slow['frames_in']} in, "
               f"{slow['frames_out']} out, {slow['skipped']} skipped; executor callbacks p50 "
               f"{slow['callback_p50_ms']:.2f} ms, p90 {slow['callback_p90_ms']:.2f} ms, "
               f"max {slow['callback_max_ms']:.2f} ms; round trip {slow['round_trip_p50_ms']:.0f} ms")  # fmt: skip
     if args.json is not None:
-        args.json.write_text(json.dumps({"rows": rows, "slow": slow, "cpu": cpu_name()}, indent=2))
+        document = {"rows": rows, "runs": runs, "slow": slow, "cpu": cpu_name(), "load": [load_before, load_after]}
+        args.json.write_text(json.dumps(document, indent=2))
     return 0
 
 

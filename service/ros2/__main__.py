@@ -11,11 +11,12 @@ SIGTERM, 2 when the parameters or TLS files cannot work, or rclpy cannot load.
 from __future__ import annotations
 
 import contextlib
+import gc
 import logging
 import sys
 from collections.abc import Sequence
 
-from service.ros2.environment import ensure_rclpy
+from service.ros2.environment import ensure_rclpy, keep_freed_memory
 
 NODE_NAME = "cfnet_stereo"
 
@@ -31,6 +32,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SystemExit as exc:
         sys.stderr.write(f"{exc}\n")
         return 2
+    keep_freed_memory()
     import rclpy
     from rcl_interfaces.msg import ParameterDescriptor
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
@@ -64,6 +66,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         stereo.start()
         executor = SingleThreadedExecutor()
         executor.add_node(node)
+        # The ~60 000 objects of the imports and set-up live as long as the node: out of the
+        # collector's reach, an occasional full collection no longer holds the GIL for ~30 ms.
+        gc.freeze()
         with contextlib.suppress(KeyboardInterrupt, ExternalShutdownException):  # SIGINT, SIGTERM
             executor.spin()
         return 0

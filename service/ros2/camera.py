@@ -20,6 +20,9 @@ from typing import Any
 
 import numpy as np
 
+from service.client.disparity_image import adjusted_disparity as shifted_disparity
+from service.client.disparity_image import disparity_range as shared_range
+
 
 class CameraInfoError(ValueError):
     """The camera_info of a pair cannot give f and T; ``reason`` says why, for logs and diagnostics."""
@@ -112,13 +115,13 @@ def stereo_camera(left_info: Any, right_info: Any) -> StereoCamera:
     )
 
 
-def adjusted_disparity(disparity: np.ndarray, camera: StereoCamera | None) -> np.ndarray:
+def adjusted_disparity(disparity: np.ndarray, camera: StereoCamera | None, out: np.ndarray | None = None) -> np.ndarray:
     """float32 (H, W) disparity of DisparityImage: the network's minus ``cx_l - cx_r`` (px).
 
-    Unknown camera: the network's map as it is (the same array when it needs no change)."""
-    if camera is None or camera.doffs == 0:
-        return disparity
-    return np.subtract(disparity, np.float32(camera.doffs), dtype=np.float32)
+    Unknown camera: the network's map as it is (the same array when it needs no change).
+    ``out``: a float32 (H, W) array to write it into (the message buffer), returned. The
+    convention is the client's (:mod:`service.client.disparity_image`), which its bags follow."""
+    return shifted_disparity(disparity, 0.0 if camera is None else camera.doffs, out)
 
 
 def valid_mask(
@@ -170,16 +173,10 @@ def set_nan(values: np.ndarray, where: np.ndarray) -> None:
 
 
 def disparity_range(max_disparity: float, camera: StereoCamera | None) -> tuple[float, float, float]:
-    """``(min_disparity, max_disparity, delta_d)`` of DisparityImage, px.
-
-    The network searches ``[0, max_disparity]`` of ``x_l - x_r``; the message's range is shifted
-    like its disparities. ``delta_d`` is the smallest disparity step the float32 map can represent
-    over the whole range: the float32 spacing at the range's largest magnitude (the map is a
-    soft-argmin, not a quantised matcher like SGBM's 1/16 px)."""
-    doffs = camera.doffs if camera is not None else 0.0
-    low, high = 0.0 - doffs, float(max_disparity) - doffs
-    top = max(abs(low), abs(high), 1.0)
-    return low, high, float(np.spacing(np.float32(top)))
+    """``(min_disparity, max_disparity, delta_d)`` of DisparityImage, px: the network's search
+    range ``[0, max_disparity]`` shifted like its disparities, and the float32 step over it
+    (:func:`service.client.disparity_image.disparity_range`)."""
+    return shared_range(max_disparity, 0.0 if camera is None else camera.doffs)
 
 
 def nan_if_unknown(value: float | None) -> float:

@@ -10,7 +10,6 @@ are NaN in x, y and z (their colour stays), so the cloud is never dense.
 
 from __future__ import annotations
 
-import sys
 from functools import lru_cache
 
 import numpy as np
@@ -22,14 +21,19 @@ FIELDS: tuple[tuple[str, int], ...] = (("x", 0), ("y", 4), ("z", 8), ("rgb", 12)
 POINT_STEP = 16
 
 
-@lru_cache(maxsize=8)
-def _rays(camera: StereoCamera, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
-    """float32 ``(u - cx) / fx`` of each column (W,) and ``(v - cy) / fy`` of each row (H, 1).
+@lru_cache(maxsize=2)
+def _rays(camera: StereoCamera, height: int, width: int) -> np.ndarray:
+    """complex64 (H, W): ``(u - cx) / fx + i·(v - cy) / fy`` of each pixel.
 
-    Cached per camera and size: a rig keeps its calibration, so each frame only multiplies."""
-    u = (np.arange(width, dtype=np.float64) - camera.cx) / camera.fx
-    v = (np.arange(height, dtype=np.float64) - camera.cy) / camera.fy
-    return u.astype(np.float32), v.astype(np.float32)[:, None]
+    ``Z · ray`` is then ``x + i·y``, which a complex64 view of the points writes in one pass
+    (a third less time than two strided float passes; float32 products, the same bits, since
+    the imaginary part of ``Z`` is 0). Cached per camera and size (2.4 MB at 640x480): a rig
+    keeps its calibration, so each frame only multiplies."""
+    u = ((np.arange(width, dtype=np.float64) - camera.cx) / camera.fx).astype(np.float32)
+    v = ((np.arange(height, dtype=np.float64) - camera.cy) / camera.fy).astype(np.float32)
+    rays = np.empty((height, width), dtype=np.complex64)
+    rays.real, rays.imag = u[None, :], v[:, None]
+    return rays
 
 
 def pack_rgb(image: np.ndarray) -> np.ndarray:
@@ -50,33 +54,38 @@ def organised_points(
 
     ``depth``: float32 (H, W) metres, NaN where invalid (NaN propagates to x and y).
     ``image``: the left image, uint8 (H, W, 3) or (H, W), for the colours; None: black.
-    ``out``: a float32 (H, W, 4) array to write into (the message buffer), else a new one.
+    ``out``: a C-contiguous float32 (H, W, 4) array to write into (the message buffer), else a new one.
     """
     height, width = depth.shape
-    u, v = _rays(camera, height, width)
     points = np.empty((height, width, 4), dtype=np.float32) if out is None else out
-    np.multiply(depth, u, out=points[:, :, 0])
-    np.multiply(depth, v, out=points[:, :, 1])
+    if not points.flags.c_contiguous or points.shape != (height, width, 4):
+        raise ValueError(f"points must be a C-contiguous ({height}, {width}, 4) array, got {points.shape}")
+    np.multiply(depth, _rays(camera, height, width), out=points.view(np.complex64)[:, :, 0])  # x + i·y
     points[:, :, 2] = depth
     _write_colours(points, image)
     return points
 
 
 def _write_colours(points: np.ndarray, image: np.ndarray | None) -> None:
-    """The ``rgb`` field of each point, written byte by byte into the points' memory: the same
-    bits as :func:`pack_rgb` (``0x00RRGGBB`` in the host's order), without uint32 temporaries
-    (a third of the time at 640x480)."""
+    """The ``rgb`` field of each point: the bits of :func:`pack_rgb` in one pass, no temporaries.
+
+    Read as a big-endian uint32, the 4 bytes from a pixel's red are ``R G B R'`` (the next
+    pixel's red): shifted right by 8 they are ``0x00RRGGBB``. A view with a 3-byte stride reads
+    them for every pixel but the last (whose 4th byte lies past the image), done by hand."""
     height, width = points.shape[:2]
-    field = points.view(np.uint8).reshape(height, width, 16)[:, :, 12:16]
-    red, green, blue, pad = (2, 1, 0, 3) if sys.byteorder == "little" else (1, 2, 3, 0)
-    field[:, :, pad] = 0
-    if image is None:
-        field[:, :, :] = 0
-    elif image.ndim == 2:
-        for i in (red, green, blue):
-            field[:, :, i] = image
-    else:
-        field[:, :, red], field[:, :, green], field[:, :, blue] = image[:, :, 0], image[:, :, 1], image[:, :, 2]
+    n = height * width
+    bits = points.view(np.uint32).reshape(n, 4)[:, 3]
+    if image is None or n == 0:
+        bits[:] = 0
+        return
+    if image.ndim == 2:
+        np.multiply(image.reshape(n), np.uint32(0x010101), out=bits)
+        return
+    flat = np.ascontiguousarray(image[:, :, :3]).reshape(3 * n)
+    shifted = np.ndarray((n - 1,), dtype=">u4", buffer=flat, strides=(3,))
+    np.right_shift(shifted, 8, out=bits[: n - 1])
+    red, green, blue = (int(x) for x in flat[-3:])
+    bits[n - 1] = (red << 16) | (green << 8) | blue
 
 
 def unpack_points(data: bytes | memoryview, height: int, width: int) -> dict[str, np.ndarray]:

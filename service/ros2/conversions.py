@@ -61,9 +61,13 @@ class InputImage:
         assert self.encoded is not None
         return self.encoded
 
+    def colours(self) -> np.ndarray:
+        """uint8 (H, W, 3) RGB or (H, W) gray, as sent or decoded from a compressed image."""
+        return self.pixels if self.pixels is not None else decode(self.encoded or b"")
+
     def rgb(self) -> np.ndarray:
         """uint8 (H, W, 3) RGB (gray replicated), decoding a compressed image."""
-        pixels = self.pixels if self.pixels is not None else decode(self.encoded or b"")
+        pixels = self.colours()
         if pixels.ndim == 2:
             return np.repeat(pixels[:, :, None], 3, axis=2)
         return pixels

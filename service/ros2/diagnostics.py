@@ -19,8 +19,10 @@ what the node itself spends per frame: converting the two images, making the out
 depth, cloud) and publishing them; ``callback_*`` are the executor's callbacks, which stay short
 because none waits for the service (``callback_max_ever_ms``: since start, first calls included).
 ``cpu_executor_s``, ``cpu_link_s`` and ``cpu_publisher_s``: CPU seconds since start of the
-executor's callbacks, the gRPC loop thread and the publishing thread (wall times on a busy
-machine include waiting for a core; these do not).
+executor's callbacks, the gRPC loop thread and the publishing thread, which splits into
+``cpu_outputs_s`` (making the messages: numpy) and ``cpu_publish_s`` (``Publisher.publish``:
+rclpy's conversion and Fast DDS's serialisation and transport); wall times on a busy machine
+include waiting for a core, these do not.
 """
 
 from __future__ import annotations
@@ -63,8 +65,11 @@ class NodeStats:
     counts: dict[str, int] = field(default_factory=lambda: dict.fromkeys(COUNTERS, 0))
     timings: dict[str, deque[float]] = field(default_factory=dict)
     callback_max_s: float = 0.0
-    #: CPU seconds by role (``executor`` callbacks, ``publisher`` thread), from ``time.thread_time``
-    cpu_s: dict[str, float] = field(default_factory=lambda: {"executor": 0.0, "publisher": 0.0})
+    #: CPU seconds by role, from ``time.thread_time``: ``executor`` callbacks, the ``publisher``
+    #: thread, and of the latter ``outputs`` (making the messages) and ``publish`` (rclpy, Fast DDS)
+    cpu_s: dict[str, float] = field(
+        default_factory=lambda: {"executor": 0.0, "publisher": 0.0, "outputs": 0.0, "publish": 0.0}
+    )
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
     def __post_init__(self) -> None:
@@ -97,15 +102,16 @@ class NodeStats:
             counts = dict(self.counts)
             samples = {name: np.asarray(values, dtype=np.float64) for name, values in self.timings.items()}
             callback = self.callback_max_s
-        timings = {
-            name: (
-                (float(np.percentile(v, 50)) * 1e3, float(np.percentile(v, 90)) * 1e3, float(v.max()) * 1e3)
-                if v.size
-                else (float("nan"),) * 3
-            )
-            for name, v in samples.items()
-        }
-        return counts, timings, callback * 1e3
+        return counts, {name: _summary_ms(v) for name, v in samples.items()}, callback * 1e3
+
+
+def _summary_ms(seconds: np.ndarray) -> tuple[float, float, float]:
+    """(p50, p90, max) in ms of a timing window (one percentile call: they are the costly part
+    of a diagnostics message), NaN before the first sample."""
+    if not seconds.size:
+        return (float("nan"),) * 3
+    p50, p90 = np.percentile(seconds, (50, 90))
+    return float(p50) * 1e3, float(p90) * 1e3, float(seconds.max()) * 1e3
 
 
 @dataclass(frozen=True)

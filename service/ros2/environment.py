@@ -17,10 +17,16 @@ Two installs work, and need different things:
 
 from __future__ import annotations
 
+import ctypes
 import importlib.util
 import os
 import sys
 from pathlib import Path
+
+#: glibc's mallopt parameters, and the values :func:`keep_freed_memory` sets.
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+MMAP_THRESHOLD = 32 << 20  # glibc's largest (HEAP_MAX_SIZE / 2 on 64-bit)
+TRIM_THRESHOLD = 256 << 20
 
 #: Set on the re-executed process, so that a failure is reported instead of looping.
 REEXEC_FLAG = "CFNET_ROS2_LIBRARY_PATH_SET"
@@ -70,3 +76,20 @@ def ensure_rclpy() -> None:
         f"LD_LIBRARY_PATH ({os.pathsep.join(ros_library_dirs()) or 'none found'}); an apt install needs "
         "`source /opt/ros/jazzy/setup.bash`. See docs/ros2.md."
     )
+
+
+def keep_freed_memory() -> bool:
+    """Let glibc's malloc keep the memory of freed large blocks for the next frame.
+
+    Each frame allocates and frees a few MB in blocks of 1 to 5 MB (gRPC's and protobuf's
+    request and answer bytes): by default glibc maps such blocks afresh, or trims its heaps
+    when they are freed, and every new page then faults and is zeroed (about 0.7 ms of the gRPC
+    thread's CPU a 640x480 frame). With a 32 MB mmap threshold and a 256 MB trim threshold the
+    blocks are reused; the node's memory stays at its working set (tens of MB). True when glibc
+    took both settings (other C libraries: nothing changes)."""
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):
+        return False
+    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    return bool(mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD)) and bool(mallopt(M_TRIM_THRESHOLD, TRIM_THRESHOLD))

@@ -12,8 +12,10 @@ Topics (relative: remap or push into a namespace, like image_pipeline's ``dispar
 
 Executor callbacks convert and pair (:mod:`service.ros2.pairing`), then hand the pair to the
 :class:`~service.ros2.bridge.ServiceBridge`; the answers are published from the bridge's
-worker thread. Nothing a camera or the service does ends the node: bad frames are dropped and
-counted (:mod:`service.ros2.diagnostics`), a lost service is reconnected.
+worker thread, into messages reused from frame to frame
+(:class:`~service.ros2.outputs.MessageBuffers`). Nothing a camera or the service does ends the
+node: bad frames are dropped and counted (:mod:`service.ros2.diagnostics`), a lost service is
+reconnected.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from typing import Any
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.event_handler import QoSMessageLostInfo, SubscriptionEventCallbacks
+from rclpy.event_handler import PublisherEventCallbacks, QoSMessageLostInfo, SubscriptionEventCallbacks
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
@@ -47,7 +49,7 @@ from service.ros2.cloud import organised_points
 from service.ros2.config import NodeConfig
 from service.ros2.conversions import BadImageError, InputImage, UnusableEncodingError, compressed_image, raw_image
 from service.ros2.diagnostics import CameraState, NodeStats, diagnostic_array, status_values
-from service.ros2.outputs import MessageBuffers, disparity_image, float_image, point_cloud
+from service.ros2.outputs import MessageBuffers, disparity_image
 from service.ros2.pairing import SIDES, MatchedPair, Side, StereoSynchronizer
 
 
@@ -97,26 +99,31 @@ class StereoDepthNode:
             history=HistoryPolicy.KEEP_LAST, depth=2,
             reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE,
         )  # fmt: skip
+        # No rclpy default QoS-event handlers (a log line on an incompatible QoS or type, which
+        # the other side logs too): each is a waitable the executor checks on every wake, and
+        # the 20 of them took 0.1 ms a wake, ~4 wakes a frame. Only message_lost is kept.
+        quiet = PublisherEventCallbacks(use_default_callbacks=False)
         self.inputs: dict[str, Any] = {}
         for side in SIDES:
             topic = f"{side}/image_rect{suffix}"
-            events = SubscriptionEventCallbacks(message_lost=self._on_message_lost)
+            events = SubscriptionEventCallbacks(message_lost=self._on_message_lost, use_default_callbacks=False)
             self.inputs[topic] = node.create_subscription(
                 image_type, topic, self._timed(partial(self._on_image, side, topic)), qos_in, event_callbacks=events
             )
             info_topic = f"{side}/camera_info"
             self.inputs[info_topic] = node.create_subscription(
-                CameraInfo, info_topic, self._timed(partial(self._on_info, side)), qos_in
-            )
-        self.pub_disparity = node.create_publisher(DisparityImage, "disparity", qos_out)
-        self.pub_uncertainty = node.create_publisher(Image, "uncertainty", qos_out)
-        self.pub_depth = node.create_publisher(Image, "depth", qos_out)
-        self.pub_points = node.create_publisher(PointCloud2, "points2", qos_out)
+                CameraInfo, info_topic, self._timed(partial(self._on_info, side)), qos_in,
+                event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False),
+            )  # fmt: skip
+        self.pub_disparity = node.create_publisher(DisparityImage, "disparity", qos_out, event_callbacks=quiet)
+        self.pub_uncertainty = node.create_publisher(Image, "uncertainty", qos_out, event_callbacks=quiet)
+        self.pub_depth = node.create_publisher(Image, "depth", qos_out, event_callbacks=quiet)
+        self.pub_points = node.create_publisher(PointCloud2, "points2", qos_out, event_callbacks=quiet)
         self.outputs = {
             "disparity": self.pub_disparity, "uncertainty": self.pub_uncertainty,
             "depth": self.pub_depth, "points2": self.pub_points,
         }  # fmt: skip
-        self.pub_diagnostics = node.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.pub_diagnostics = node.create_publisher(DiagnosticArray, "/diagnostics", 10, event_callbacks=quiet)
         self.bridge = ServiceBridge(config.service, self._on_result, self._on_skipped, self._on_lost, self._on_state)
         self._buffers = MessageBuffers()  # used by the bridge's one publisher thread only
         wait = config.sync.camera_info_wait_s
@@ -130,6 +137,10 @@ class StereoDepthNode:
     def close(self) -> None:
         self.bridge.stop()
 
+    def _shutting_down(self) -> bool:
+        """True once rclpy's context is shut down (by a signal or ``rclpy.shutdown``)."""
+        return not self.node.context.ok()
+
     # ------------------------------------------------------------------ executor callbacks
 
     def _timed(self, callback: Callable[..., None]) -> Callable[..., None]:
@@ -139,6 +150,12 @@ class StereoDepthNode:
             t0, c0 = time.perf_counter(), time.thread_time()
             try:
                 callback(*args)
+            except Exception:
+                # SIGINT/SIGTERM invalidate the context while a timer may be running: its
+                # publish then fails, and that is shutdown, not a fault to crash the exit code on.
+                if self._shutting_down():
+                    return
+                raise
             finally:
                 self.stats.callback(time.perf_counter() - t0)
                 self.stats.cpu("executor", time.thread_time() - c0)
@@ -251,6 +268,10 @@ class StereoDepthNode:
         c0 = time.thread_time()
         try:
             self._publish(job, result)
+        except Exception:
+            if self._shutting_down():  # an answer arriving as the context goes (see _timed)
+                return
+            raise
         finally:
             self.stats.cpu("publisher", time.thread_time() - c0)
 
@@ -268,38 +289,49 @@ class StereoDepthNode:
             )
             return
         t0 = time.perf_counter()
+        c0 = time.thread_time()
         ctx: PairContext = job.context
         want = {name: pub.get_subscription_count() > 0 for name, pub in self.outputs.items()}
         camera, out = ctx.camera, self.config.output
         disparity, uncertainty = result.disparity, result.uncertainty
-        adjusted = adjusted_disparity(disparity, camera)
+        buffers, shape, header = self._buffers, disparity.shape, ctx.header
+        # The adjusted disparity goes straight into the DisparityImage's bytes when it is published.
+        target = buffers.view("disparity", shape) if want["disparity"] else None
+        adjusted = adjusted_disparity(disparity, camera, out=target)
+        shifted = camera is not None and camera.doffs != 0
         geometry = camera is not None and (want["depth"] or want["points2"])
         valid = None
         if geometry or out.mask_disparity:
-            valid = valid_mask(disparity, adjusted, uncertainty, out.max_uncertainty)
+            valid = valid_mask(disparity, adjusted if shifted else disparity, uncertainty, out.max_uncertainty)
         messages: list[tuple[Any, Any]] = []
-        buffers, shape = self._buffers, disparity.shape
-        if want["disparity"]:
-            invalid = ~valid if out.mask_disparity and valid is not None else None
-            max_disparity = self.bridge.status().max_disparity
-            message = disparity_image(ctx.header, adjusted, camera, max_disparity, invalid, buffers)
-            messages.append((self.pub_disparity, message))
-        if want["uncertainty"]:
-            data, view = buffers.get("uncertainty", shape)
-            np.copyto(view, uncertainty)
-            messages.append((self.pub_uncertainty, float_image(ctx.header, view, data)))
         if geometry and camera is not None and valid is not None:
-            data, view = buffers.get("depth", shape)  # the points need it even when depth is not published
+            # The points need the depth even when depth is not published.
+            depth_msg, view = buffers.image("depth", shape)
             depth = depth_map(adjusted, camera, valid, out=view)
             if want["depth"]:
-                messages.append((self.pub_depth, float_image(ctx.header, depth, data)))
+                depth_msg.header = header
+                messages.append((self.pub_depth, depth_msg))
             if want["points2"]:
-                data, view = buffers.get("points2", (*shape, 4))
-                points = organised_points(depth, camera, ctx.left.rgb(), out=view)
-                messages.append((self.pub_points, point_cloud(ctx.header, points, data)))
-        t1 = time.perf_counter()
+                cloud, points = buffers.cloud(shape)
+                organised_points(depth, camera, ctx.left.colours(), out=points)
+                cloud.header = header
+                messages.append((self.pub_points, cloud))
+        if want["disparity"]:  # after depth: masking writes into the adjusted map
+            invalid = ~valid if out.mask_disparity and valid is not None else None
+            max_disparity = self.bridge.status().max_disparity
+            message = disparity_image(header, adjusted, camera, max_disparity, invalid, buffers)
+            messages.insert(0, (self.pub_disparity, message))
+        if want["uncertainty"]:
+            image, view = buffers.image("uncertainty", shape)
+            np.copyto(view, uncertainty)
+            image.header = header
+            messages.insert(1 if want["disparity"] else 0, (self.pub_uncertainty, image))
+        t1, c1 = time.perf_counter(), time.thread_time()
         for publisher, message in messages:
             publisher.publish(message)
+        c2 = time.thread_time()
+        self.stats.cpu("outputs", c1 - c0)
+        self.stats.cpu("publish", c2 - c1)
         self.stats.time("outputs", t1 - t0)
         self.stats.time("publish", time.perf_counter() - t1)
         self.stats.add("out")

@@ -32,22 +32,61 @@ M = TypeVar("M")
 
 
 class MessageBuffers:
-    """One reusable ``array.array('B')`` per output, with a numpy view to compute into.
+    """One reusable message per output, whose ``data`` is an ``array.array('B')`` with a numpy
+    view to compute into (:meth:`get`, :meth:`image`, :meth:`disparity`, :meth:`cloud`).
 
-    ``Publisher.publish`` copies a message into the middleware before it returns, so the next
-    frame may write into the same bytes: no allocation (and first-touch page faults) of the
-    ~8 MB a 640x480 frame's outputs take. One thread (the node's publisher) uses them."""
+    ``Publisher.publish`` copies a message before it returns (rclpy's C conversion copies the
+    buffer into a C message, which Fast DDS serialises), so the next frame may write into the
+    same message and bytes: no allocation (and first-touch page faults) of the ~8.5 MB a 640x480
+    frame's outputs take, and no message construction (50 to 250 µs a message whose fields
+    are checked). A message is made again only when the image size changes. One thread (the
+    node's publisher) uses them, and publishes a frame's messages before it makes the next."""
 
     def __init__(self) -> None:
-        self._buffers: dict[str, array.array[int]] = {}
+        self._buffers: dict[str, tuple[array.array[int], np.ndarray]] = {}
+        self._messages: dict[str, tuple[tuple[int, ...], Any]] = {}
 
     def get(self, name: str, shape: tuple[int, ...]) -> tuple[array.array[int], np.ndarray]:
         """The bytes of output ``name`` and a float32 view of them of ``shape``."""
-        nbytes = 4 * int(np.prod(shape))
-        data = self._buffers.get(name)
-        if data is None or len(data) != nbytes:
-            data = self._buffers[name] = array.array("B", bytes(nbytes))
-        return data, np.frombuffer(data, dtype=np.float32).reshape(shape)
+        slot = self._buffers.get(name)
+        if slot is None or slot[1].shape != shape:
+            data = array.array("B", bytes(4 * math.prod(shape)))
+            slot = self._buffers[name] = (data, np.frombuffer(data, dtype=np.float32).reshape(shape))
+        return slot
+
+    def view(self, name: str, shape: tuple[int, ...]) -> np.ndarray:
+        """The float32 view of output ``name``'s bytes (:meth:`get`)."""
+        return self.get(name, shape)[1]
+
+    def _message(self, name: str, shape: tuple[int, ...], make: Callable[[array.array[int]], Any]) -> Any:
+        data, _ = self.get(name, shape)
+        kept = self._messages.get(name)
+        if kept is None or kept[0] != shape:
+            kept = self._messages[name] = (shape, make(data))
+        return kept[1]
+
+    def image(self, name: str, shape: tuple[int, int]) -> tuple[Image, np.ndarray]:
+        """Output ``name``'s reusable 32FC1 Image of ``shape`` (H, W) and the view of its data."""
+        message = self._message(name, shape, lambda data: _image_message(shape, data))
+        return message, self.view(name, shape)
+
+    def disparity(self, shape: tuple[int, int]) -> tuple[DisparityImage, np.ndarray]:
+        """The reusable DisparityImage of ``shape`` (H, W) and the view of its image's data."""
+
+        def make(data: array.array[int]) -> DisparityImage:
+            message = _new(DisparityImage)
+            message.image = _image_message(shape, data)
+            message.valid_window = RegionOfInterest(
+                x_offset=0, y_offset=0, height=shape[0], width=shape[1], do_rectify=False
+            )
+            return message
+
+        return self._message("disparity", shape, make), self.view("disparity", shape)
+
+    def cloud(self, shape: tuple[int, int]) -> tuple[PointCloud2, np.ndarray]:
+        """The reusable organised PointCloud2 of ``shape`` (H, W) and the (H, W, 4) view of its data."""
+        message = self._message("points2", (*shape, 4), lambda data: _cloud_message(shape, data))
+        return message, self.view("points2", (*shape, 4))
 
 
 def _copy(values: np.ndarray) -> array.array[int]:
@@ -74,16 +113,35 @@ def _new(cls: Callable[..., M]) -> M:
     return cls(check_fields=True) if _KEEPS_ARRAYS[cls] else cls()
 
 
+def _image_message(shape: tuple[int, ...], data: array.array[int]) -> Image:
+    """A 32FC1 Image of ``shape`` (H, W) whose ``data`` is ``data`` itself (native byte order, flagged)."""
+    height, width = (int(x) for x in shape[:2])
+    msg = _new(Image)
+    msg.height, msg.width, msg.encoding = height, width, "32FC1"
+    msg.is_bigendian, msg.step = int(sys.byteorder == "big"), width * 4
+    msg.data = data
+    return msg
+
+
+def _cloud_message(shape: tuple[int, ...], data: array.array[int]) -> PointCloud2:
+    """An organised PointCloud2 of ``shape`` (H, W) of ``x, y, z, rgb`` points whose ``data`` is ``data``."""
+    height, width = (int(x) for x in shape[:2])
+    msg = _new(PointCloud2)
+    msg.height, msg.width = height, width
+    msg.fields = [PointField(name=name, offset=offset, datatype=PointField.FLOAT32, count=1) for name, offset in FIELDS]
+    msg.is_bigendian, msg.point_step, msg.row_step = sys.byteorder == "big", POINT_STEP, POINT_STEP * width
+    msg.data = data
+    msg.is_dense = False
+    return msg
+
+
 def float_image(header: Any, values: np.ndarray, data: array.array[int] | None = None) -> Image:
     """32FC1 ``sensor_msgs/Image`` of a float32 (H, W) map (native byte order, flagged).
 
     ``data``: the message's bytes when ``values`` is a view of them (:class:`MessageBuffers`),
     else ``values`` is copied."""
-    height, width = (int(x) for x in values.shape)
-    msg = _new(Image)
-    msg.header, msg.height, msg.width, msg.encoding = header, height, width, "32FC1"
-    msg.is_bigendian, msg.step = int(sys.byteorder == "big"), width * 4
-    msg.data = _copy(values) if data is None else data
+    msg = _image_message(values.shape, _copy(values) if data is None else data)
+    msg.header = header
     return msg
 
 
@@ -98,34 +156,33 @@ def disparity_image(
     """``stereo_msgs/DisparityImage`` of the adjusted disparity (float32 (H, W) px).
 
     ``invalid`` (bool (H, W)): pixels to mark invalid, set just below ``min_disparity`` (the
-    message's convention: "any disparity less than min_disparity is invalid")."""
+    message's convention: "any disparity less than min_disparity is invalid"). With ``buffers``
+    the message is the reused one, and ``disparity`` may be its own view (then not copied)."""
     low, high, step = disparity_range(max_disparity, camera)
     height, width = (int(x) for x in disparity.shape)
-    data, values = (None, disparity.copy()) if buffers is None else buffers.get("disparity", (height, width))
-    if data is not None:
-        np.copyto(values, disparity)
+    msg: DisparityImage | None = None
+    if buffers is None:
+        values = disparity.copy()
+    else:
+        msg, values = buffers.disparity((height, width))
+        if values is not disparity:
+            np.copyto(values, disparity)
     if invalid is not None:
         np.copyto(values, np.float32(low - 1.0), where=invalid)
-    return DisparityImage(
-        header=header,
-        image=float_image(header, values, data),
-        f=camera.fx if camera is not None else math.nan,
-        t=camera.baseline_m if camera is not None else math.nan,
-        valid_window=RegionOfInterest(x_offset=0, y_offset=0, height=height, width=width, do_rectify=False),
-        min_disparity=low,
-        max_disparity=high,
-        delta_d=step,
-    )
+    if msg is None:
+        msg = _new(DisparityImage)
+        msg.image = float_image(header, values)
+        msg.valid_window = RegionOfInterest(x_offset=0, y_offset=0, height=height, width=width, do_rectify=False)
+    msg.header = msg.image.header = header
+    msg.f = float(camera.fx) if camera is not None else math.nan
+    msg.t = float(camera.baseline_m) if camera is not None else math.nan
+    msg.min_disparity, msg.max_disparity, msg.delta_d = low, high, step
+    return msg
 
 
 def point_cloud(header: Any, points: np.ndarray, data: array.array[int] | None = None) -> PointCloud2:
     """Organised ``sensor_msgs/PointCloud2`` of float32 (H, W, 4) ``x, y, z, rgb`` points
     (``data``: their bytes when ``points`` is a :class:`MessageBuffers` view)."""
-    height, width = (int(x) for x in points.shape[:2])
-    msg = _new(PointCloud2)
-    msg.header, msg.height, msg.width = header, height, width
-    msg.fields = [PointField(name=name, offset=offset, datatype=PointField.FLOAT32, count=1) for name, offset in FIELDS]
-    msg.is_bigendian, msg.point_step, msg.row_step = sys.byteorder == "big", POINT_STEP, POINT_STEP * width
-    msg.data = _copy(points) if data is None else data
-    msg.is_dense = False
+    msg = _cloud_message(points.shape, _copy(points) if data is None else data)
+    msg.header = header
     return msg

@@ -154,7 +154,8 @@ def check_bag(live: Live, published: list[tuple[str, int, Any]], live_maps: dict
     from rosbags.typesys import Stores, get_typestore
 
     store = get_typestore(Stores.ROS2_HUMBLE)
-    bag, out = live.tmp / "live_bag", live.tmp / "live_depth_bag"  # rosbags reads NAME.bag as ROS 1
+    # The client reads a rosbag2 folder whatever its name (rosbags itself takes NAME.bag for ROS 1).
+    bag, out = live.tmp / "live.bag", live.tmp / "live_depth_bag"
     types = {"image_rect": "sensor_msgs/msg/Image", "camera_info": "sensor_msgs/msg/CameraInfo"}
     with Writer(bag, version=9) as writer:
         conns = {}
@@ -179,8 +180,11 @@ def check_bag(live: Live, published: list[tuple[str, int, Any]], live_maps: dict
     for stamp_ns, (disparity, uncertainty, doffs, msgs) in live_maps.items():
         bag_msg = got["/cfnet/disparity"][stamp_ns]
         bag_d = np.frombuffer(bytes(bag_msg.image.data), "<f4").reshape(disparity.shape)
-        # The bag writer stores the network's disparity; the node subtracts cx_l - cx_r (0 but once).
-        assert np.array_equal(disparity, bag_d if doffs == 0 else (bag_d - np.float32(doffs)).astype(np.float32))
+        # Both minus cx_l - cx_r (0 but for the motorcycle), with the same range and step.
+        assert np.array_equal(disparity, bag_d)
         bag_u = np.frombuffer(bytes(got["/cfnet/uncertainty"][stamp_ns].data), "<f4").reshape(uncertainty.shape)
         assert np.array_equal(uncertainty, bag_u)
-        assert (np.float32(bag_msg.f), np.float32(bag_msg.t)) == (msgs["disparity"].f, msgs["disparity"].t)
+        live_msg = msgs["disparity"]
+        assert (np.float32(bag_msg.f), np.float32(bag_msg.t)) == (live_msg.f, live_msg.t)
+        fields = ("min_disparity", "max_disparity", "delta_d")
+        assert [np.float32(getattr(bag_msg, f)) for f in fields] == [getattr(live_msg, f) for f in fields], doffs

@@ -65,3 +65,78 @@ def test_float_image_and_point_cloud_layout() -> None:
     fields = unpack_points(bytes(cloud.data), 3, 4)
     assert np.isnan(fields["x"][1, 2]) and fields["z"][0, 0] == 2.0 and fields["x"][0, 0] == np.float32(2.0 * -80 / 200)
     assert np.array_equal(fields["r"], rgb[:, :, 0]) and np.array_equal(fields["b"], rgb[:, :, 2])
+
+
+def test_reused_messages_are_published_before_they_are_rewritten(ros_env: dict[str, str]) -> None:
+    """MessageBuffers hands out the same message and bytes every frame: what a subscriber got for
+    one frame must not change when the next frame is written into them, because
+    ``Publisher.publish`` copies the message before it returns (the premise of the reuse)."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import Image
+
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    try:
+        node = rclpy.create_node("reuse_check", context=context)
+        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        received: list[np.ndarray] = []
+        pub = node.create_publisher(Image, "/reuse_check/uncertainty", qos)
+        node.create_subscription(Image, "/reuse_check/uncertainty", lambda m: received.append(float_map(m).copy()), qos)
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        buffers = MessageBuffers()
+        frames = [np.full((4, 6), float(i), dtype=np.float32) for i in range(3)]
+        messages = []
+        for i, values in enumerate(frames):
+            msg, view = buffers.image("uncertainty", (4, 6))
+            messages.append(msg)
+            np.copyto(view, values)
+            msg.header = header(i)
+            pub.publish(msg)
+            view[:] = -1.0  # the next frame's writes, before anyone read this one
+        assert all(m is messages[0] for m in messages)  # one message, reused
+        for _ in range(200):
+            if len(received) == 3:
+                break
+            executor.spin_once(timeout_sec=0.05)
+        assert [r.tolist() for r in received] == [f.tolist() for f in frames]
+        msg, _ = buffers.image("uncertainty", (5, 6))  # another size: a new message
+        assert msg is not messages[0] and (msg.height, msg.width, len(msg.data)) == (5, 6, 120)
+        executor.shutdown()
+        node.destroy_node()
+    finally:
+        context.try_shutdown()
+
+
+def test_a_timer_publishing_as_the_context_shuts_down_is_not_a_crash(ros_env: dict[str, str]) -> None:
+    """SIGINT shuts rclpy's context down while the executor may be inside a timer: the
+    diagnostics timer's publish then raises RCLError ("publisher's context is invalid"), which
+    used to escape ``executor.spin`` and end the node with a traceback and a non-zero code. The
+    node's callback wrapper treats a failure after shutdown as shutdown, and only then."""
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    from service.ros2.diagnostics import NodeStats
+    from service.ros2.node import StereoDepthNode
+
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node("shutdown_check", context=context)
+    pub = node.create_publisher(DiagnosticArray, "/shutdown_check/diagnostics", 1)
+    stereo = object.__new__(StereoDepthNode)  # only what _timed and _shutting_down use
+    stereo.node, stereo.stats = node, NodeStats()
+    publish = stereo._timed(lambda: pub.publish(DiagnosticArray()))
+    try:
+        publish()  # a live context: published
+        boom = stereo._timed(lambda: (_ for _ in ()).throw(RuntimeError("a real fault")))
+        with pytest.raises(RuntimeError, match="a real fault"):
+            boom()  # while running, a fault is raised as it is
+        context.shutdown()
+        with pytest.raises(Exception, match="context is invalid"):
+            pub.publish(DiagnosticArray())  # the failure the wrapper has to absorb
+        publish()  # absorbed: no exception
+    finally:
+        node.destroy_node()
+        context.try_shutdown()

@@ -289,6 +289,87 @@ def test_organised_points_follow_the_pinhole_model() -> None:
     assert (pack_rgb(gray).view(np.uint32) == (gray.astype(np.uint32) * 0x010101)).all()
 
 
+@pytest.mark.parametrize("shape", [(1, 1), (3, 7), (48, 64)])
+@pytest.mark.parametrize("colour", ["rgb", "rgba_view", "gray", "none"])
+def test_points_written_in_place_have_the_bits_of_the_plain_formulas(shape: tuple[int, int], colour: str) -> None:
+    """The one-pass x + i·y product and the shifted big-endian colour read give exactly the
+    float32 products and pack_rgb's bits, into a reused (dirty) buffer, for any size (the last
+    pixel's colour is done by hand) and for gray, RGBA views and no image."""
+    rng = np.random.default_rng(sum(shape))
+    h, w = shape
+    cam = StereoCamera(fx=410.0, fy=395.0, cx=w / 2 - 0.3, cy=h / 2 + 0.7, cx_right=w / 2, baseline_m=0.1)
+    depth = rng.uniform(0.5, 9.0, shape).astype(np.float32)
+    depth.flat[:: max(1, depth.size // 3)] = np.nan
+    rgba = rng.integers(0, 256, (h, w, 4), dtype=np.uint8)
+    image = {"rgb": rgba[:, :, :3].copy(), "rgba_view": rgba, "gray": rgba[:, :, 1].copy(), "none": None}[colour]
+    out = np.full((h, w, 4), 7.0, dtype=np.float32)  # a previous frame's points
+    points = organised_points(depth, cam, image, out=out)
+    assert points is out
+    u = ((np.arange(w) - cam.cx) / cam.fx).astype(np.float32)
+    v = ((np.arange(h) - cam.cy) / cam.fy).astype(np.float32)
+    assert np.array_equal(points[:, :, 0], depth * u[None, :], equal_nan=True)
+    assert np.array_equal(points[:, :, 1], depth * v[:, None], equal_nan=True)
+    assert np.array_equal(points[:, :, 2], depth, equal_nan=True)
+    bits = points[:, :, 3].copy().view(np.uint32)
+    expected = np.zeros(shape, np.uint32) if image is None else pack_rgb(image).view(np.uint32)
+    assert np.array_equal(bits, expected)
+    with pytest.raises(ValueError, match="C-contiguous"):
+        organised_points(depth, cam, image, out=np.zeros((h, w, 8), np.float32)[:, :, ::2])
+
+
+def test_the_adjusted_disparity_is_written_into_a_buffer() -> None:
+    d = np.array([[1.0, 2.5], [-3.0, np.nan]], dtype=np.float32)
+    out = np.full((2, 2), 9.0, dtype=np.float32)
+    shifted = stereo_camera(*rig(cx_r=90.0))  # cx_l - cx_r = -10
+    assert adjusted_disparity(d, shifted, out=out) is out
+    assert np.array_equal(out, d + np.float32(10.0), equal_nan=True)
+    assert adjusted_disparity(d, None, out=out) is out and np.array_equal(out, d, equal_nan=True)
+
+
+# ----------------------------------------------------------------------------- the process
+
+
+def test_freed_blocks_are_kept_for_the_next_frame() -> None:
+    """keep_freed_memory: allocating and freeing the blocks of a frame (a few MB, in a thread as
+    gRPC's are) no longer faults their pages in again each time."""
+    code = """
+import sys, threading, resource
+from service.ros2.environment import keep_freed_memory
+if sys.argv[1] == "kept":
+    assert keep_freed_memory()
+def frames():
+    for _ in range(40):
+        blocks = [bytearray(n) for n in (1_843_200, 2_457_600, 1_228_800)]
+        del blocks
+t = threading.Thread(target=frames); t.start(); t.join()  # warm up: the arena exists
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+t = threading.Thread(target=frames); t.start(); t.join()
+print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
+    faults = {}
+    for mode in ("default", "kept"):
+        done = subprocess.run([sys.executable, "-c", code, mode], cwd=REPO, capture_output=True, text=True, timeout=120)
+        assert done.returncode == 0, done.stderr
+        faults[mode] = int(done.stdout)
+    # 40 frames of 5.5 MB: ~54 000 page faults when each block is mapped afresh, none when kept.
+    assert faults["default"] > 20_000 and faults["kept"] < 2_000, faults
+
+
+def test_timing_summaries_are_numpy_percentiles() -> None:
+    from service.ros2.diagnostics import NodeStats
+
+    stats = NodeStats(window=50)
+    samples = np.random.default_rng(5).exponential(0.004, 80)
+    for x in samples:
+        stats.time("publish", float(x))
+    _, timings, _ = stats.snapshot()
+    window = samples[-50:]
+    assert timings["publish"] == (
+        float(np.percentile(window, 50)) * 1e3, float(np.percentile(window, 90)) * 1e3, float(window.max()) * 1e3
+    )  # fmt: skip
+    assert all(math.isnan(x) for x in timings["round_trip"])
+
+
 # ----------------------------------------------------------------------------- parameters
 
 
