@@ -15,8 +15,8 @@ from service.client import Frame, StereoResult
 from service.ros2.bridge import ConnectionState, Job, ServiceBridge
 from service.ros2.config import ServiceConfig
 from tests.ros2.support import TcpProxy, wait_for
-from tests.service.helpers import ServiceProcess
 from tests.service.fakes import fake_server, pair
+from tests.service.helpers import ServiceProcess
 
 
 class Recorder:
