@@ -11,8 +11,10 @@ TORCH_FIND_LINKS ?= /opt/wheels
 # A fresh virtual environment exactly as the lock says: pinned, hash-checked (pip refuses anything
 # unlisted or with another hash), then this project editable without build isolation (its build
 # requirements are in the lock too, so no build step fetches an unpinned setuptools). The lock's
-# pip, setuptools and wheel go first, hash-checked: they build the lock's one sdist (empy, which
-# ROS 2's rosidl needs) without build isolation, so no build step fetches anything unpinned.
+# build tools go first, hash-checked: pip, setuptools and wheel, and poetry-core, the backend of
+# compose-go (its release ships no wheel); they build the lock's sdists (empy, which ROS 2's
+# rosidl needs, and compose-go) without build isolation, so no build step fetches anything
+# unpinned. A clean machine has no pip cache of built wheels: CI runs with PIP_NO_CACHE_DIR=1.
 PYTHON ?= python3
 SHELL := /bin/bash
 # pip's notes about index locations of the machine's pip.conf that do not exist, and setuptools'
@@ -23,7 +25,7 @@ QUIET_PIP = 2>&1 | { grep -v -e "is ignored: it is neither a file nor a director
 	@$(PYTHON) -c 'import sys; sys.exit(sys.version_info[:2] != (3, 11))' || \
 		{ echo "the lock files are for CPython 3.11: PYTHON=python3.11 make install" >&2; exit 1; }
 	$(PYTHON) -m venv .venv
-	awk -v want=" pip setuptools wheel " '/^[A-Za-z0-9]/ {split($$1, a, "=="); keep = index(want, " " a[1] " ") > 0} \
+	awk -v want=" pip setuptools wheel poetry-core " '/^[A-Za-z0-9]/ {split($$1, a, "=="); keep = index(want, " " a[1] " ") > 0} \
 		keep' "$(LOCK)" > .venv/build-tools.lock
 	set -o pipefail; .venv/bin/pip install -q --require-hashes --no-deps -r .venv/build-tools.lock $(QUIET_PIP)
 	set -o pipefail; .venv/bin/pip install -q --require-hashes --no-deps --no-build-isolation \
