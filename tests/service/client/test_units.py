@@ -15,15 +15,8 @@ import numpy as np
 import pytest
 
 from service.client import Frame, HttpStereoClient, StereoClient, TlsConfig, TlsConfigError
-from service.client.grpc_client import (
-    _serialize,
-    channel_options,
-    frame_message,
-    request_bytes,
-    result_from_message,
-    service_config,
-    target_host,
-)
+from service.client.grpc_client import channel_options, service_config, target_host
+from service.client.messages import _serialize, frame_message, request_bytes, result_from_message
 from service.client.tls import cause_of, certificate_validity
 from service.wire.stubs import pb
 from tests.conftest import require_system
