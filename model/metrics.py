@@ -6,7 +6,8 @@ an optional extra mask). Metrics:
 * ``epe``: mean e ("end-point error"; for 1-D disparity this *is* Middlebury's and ETH3D's "avgerr",
   reported again as ``avg_error`` under that name);
 * ``d1``: % of pixels with e > 3 px **and** e > 5 % of d (KITTI 2015's D1);
-* ``bad1``, ``bad2``, ``bad3``: % of pixels with e > 1, 2, 3 px (Middlebury/ETH3D "bad 1.0" ...).
+* ``bad0.5``, ``bad1``, ``bad2``, ``bad3``: % of pixels with e > 0.5, 1, 2, 3 px (Middlebury/ETH3D
+  "bad 0.5", "bad 1.0" ...; the sub-pixel thresholds are where pixel locking shows).
 
 Pixel locking (:func:`fraction_counts`): the histogram of the fractional part of the *predicted*
 disparity. Ground truth of a real scene has uniform fractions; a network that snaps to integer
@@ -56,6 +57,7 @@ class ErrorCounts:
 
     n: int = 0
     abs_sum: float = 0.0
+    bad05: int = 0
     bad1: int = 0
     bad2: int = 0
     bad3: int = 0
@@ -68,12 +70,13 @@ class ErrorCounts:
         """epe and avg_error in px, d1 and bad* in %; NaN when there is no valid pixel."""
         if self.n == 0:
             nan = float("nan")
-            return {"epe": nan, "d1": nan, "bad1": nan, "bad2": nan, "bad3": nan, "avg_error": nan}
+            return {"epe": nan, "d1": nan, "bad0.5": nan, "bad1": nan, "bad2": nan, "bad3": nan, "avg_error": nan}
         epe = self.abs_sum / self.n
         pct = 100.0 / self.n
         return {
             "epe": epe,
             "d1": self.d1 * pct,
+            "bad0.5": self.bad05 * pct,
             "bad1": self.bad1 * pct,
             "bad2": self.bad2 * pct,
             "bad3": self.bad3 * pct,
@@ -98,6 +101,7 @@ def error_counts(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = Non
     return ErrorCounts(
         n=int(valid.sum()),
         abs_sum=float(e.sum()),
+        bad05=int((e > 0.5).sum()),
         bad1=int((e > 1.0).sum()),
         bad2=int((e > 2.0).sum()),
         bad3=int((e > 3.0).sum()),

@@ -19,13 +19,15 @@ __all__ = ["format_table", "write_outputs"]
 def format_table(results: Sequence[MethodResult], title: str) -> str:
     """A plain-text table of pooled metrics, one row per method."""
     header = (
-        f"{'method':<28} {'pairs':>5} {'EPE px':>8} {'D1 %':>7} {'bad1 %':>7} {'bad2 %':>7} {'bad3 %':>7} {'s/pair':>7}"
+        f"{'method':<28} {'pairs':>5} {'EPE px':>8} {'D1 %':>7} {'bad.5 %':>7} {'bad1 %':>7} "
+        f"{'bad2 %':>7} {'bad3 %':>7} {'s/pair':>7}"
     )
     lines = [title, header, "-" * len(header)]
     for r in results:
         m = r.pooled
         lines.append(
-            f"{r.method:<28} {len(r.per_image):>5} {m['epe']:>8.3f} {m['d1']:>7.2f} {m['bad1']:>7.2f} "
+            f"{r.method:<28} {len(r.per_image):>5} {m['epe']:>8.3f} {m['d1']:>7.2f} {m['bad0.5']:>7.2f} "
+            f"{m['bad1']:>7.2f} "
             f"{m['bad2']:>7.2f} {m['bad3']:>7.2f} {r.seconds_per_pair:>7.2f}"
         )
     lines.append("(pooled over all valid pixels of all pairs; EPE = average error; D1: > 3 px and > 5 %)")

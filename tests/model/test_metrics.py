@@ -26,7 +26,11 @@ def test_metrics_by_hand() -> None:
     m = c.metrics()
     assert m["epe"] == pytest.approx(12.5 / 6)
     assert m["avg_error"] == m["epe"]
+    assert m["bad0.5"] == pytest.approx(100 * 4 / 6)  # strictly above 0.5: the 0.5 error is not bad
     assert m["bad1"] == pytest.approx(100 * 4 / 6)  # 4, 2.5, 1.5, 4
+    # the sub-pixel threshold apart from bad-1: errors 0.25, 0.75, 1.25 of 3 pixels
+    sub = error_counts(np.array([[10.25, 20.75, 31.25]]), np.array([[10.0, 20.0, 30.0]])).metrics()
+    assert sub["bad0.5"] == pytest.approx(100 * 2 / 3) and sub["bad1"] == pytest.approx(100 / 3)
     assert m["bad2"] == pytest.approx(100 * 3 / 6)  # 4, 2.5, 4
     assert m["bad3"] == pytest.approx(100 * 2 / 6)  # 4, 4
     # D1: > 3 px AND > 5 %: 4 on 100 is 4 % (no), 4 on 2 is 200 % (yes)
