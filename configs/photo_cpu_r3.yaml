@@ -16,7 +16,7 @@ activation: relu
 switch_to_mish_at: null
 batch_size: 2
 lr: 0.0005                   # round two ended at 2.5e-4; a fresh Adam restarts below the reference's 1e-3
-lr_schedule: "1500,1900:2"   # halvings put where this session's run should end (set on resume at step 340)
+lr_schedule: "1300,1500:2"   # halvings put where this session's run should end (set on resume at step 691, moved at step 930 when the machine went quieter)
 schedule_unit: step
 max_steps: 20000
 # the final stage's distribution against the two-hot target of the ground truth (docs/training.md,
