@@ -26,13 +26,9 @@ _STATUS = {
 _CODE_NAMES: dict[int, str] = {status.value[0]: status.name for status in grpc.StatusCode}
 
 
-def _set_image(message: Any, image: ImageInput) -> None:
-    """Write ``image`` into the ``pb.Image`` ``message`` in place: the message
-    :func:`~service.wire.messages.image_message` makes, with the pixels copied once (a message
-    handed to a constructor or to ``MergeFrom`` is copied by serialising and parsing it)."""
-    if isinstance(image, bytes | bytearray | memoryview):
-        message.encoded = bytes(image)
-        return
+def _raw_pixels(image: ImageInput) -> np.ndarray:
+    """A raw input image as C-contiguous uint8 (H, W, C): gray (H, W) gets C = 1; other dtypes
+    or ranks are a ValueError naming them (the one check of both request builders)."""
     array = np.asarray(image)
     if array.dtype != np.uint8:
         raise ValueError(f"raw images are uint8, got {array.dtype}")
@@ -40,9 +36,20 @@ def _set_image(message: Any, image: ImageInput) -> None:
         array = array[:, :, None]
     if array.ndim != 3:
         raise ValueError(f"a raw image is (H, W) or (H, W, C), got shape {array.shape}")
+    return np.ascontiguousarray(array)
+
+
+def _set_image(message: Any, image: ImageInput) -> None:
+    """Write ``image`` into the ``pb.Image`` ``message`` in place: the message
+    :func:`~service.wire.messages.image_message` makes, with the pixels copied once (a message
+    handed to a constructor or to ``MergeFrom`` is copied by serialising and parsing it)."""
+    if isinstance(image, bytes | bytearray | memoryview):
+        message.encoded = bytes(image)
+        return
+    array = _raw_pixels(image)
     raw = message.raw
     raw.height, raw.width, raw.channels = (int(x) for x in array.shape)
-    raw.data = np.ascontiguousarray(array).tobytes()
+    raw.data = array.tobytes()
 
 
 def frame_message(frame: Frame, message: Any = None) -> Any:
@@ -86,16 +93,10 @@ def _image_parts(image: ImageInput) -> list[Any]:
     join: an encoded file or the raw pixels themselves, not copied."""
     if isinstance(image, bytes | bytearray | memoryview):
         return _delimited(_number(pb.Image, "encoded"), [image])
-    array = np.asarray(image)
-    if array.dtype != np.uint8:
-        raise ValueError(f"raw images are uint8, got {array.dtype}")
-    if array.ndim == 2:
-        array = array[:, :, None]
-    if array.ndim != 3:
-        raise ValueError(f"a raw image is (H, W) or (H, W, C), got shape {array.shape}")
+    array = _raw_pixels(image)
     height, width, channels = (int(x) for x in array.shape)
     parts: list[Any] = [pb.RawImage(height=height, width=width, channels=channels).SerializeToString()]
-    pixels = np.ascontiguousarray(array).reshape(-1).data  # uint8: a flat buffer of bytes
+    pixels = array.reshape(-1).data  # uint8: a flat buffer of bytes
     if pixels.nbytes:  # proto3 leaves an empty bytes field out
         parts += _delimited(_number(pb.RawImage, "data"), [pixels])
     return _delimited(_number(pb.Image, "raw"), parts)
