@@ -47,6 +47,23 @@ class SyntheticConfig:
             ±5 of each other, as a robot that streams both cameras with one encoder setting sends them.
         photo_sources: the texture bank's sources (:data:`model.data.photos.PHOTO_SOURCES`; default
             scikit-image's 18 photographs, round two's bank; docs/textures.md).
+        fill_prob: probability that a scene has the "fill" layout (:mod:`model.data.synthetic.geometry`)
+            instead of rounds one to three's (a far background, objects anywhere in front of it,
+            sizes independent of depth): a ground plane that runs from far at the top to near at
+            the bottom and objects whose size grows with their disparity, as near things are big in
+            a real view, so the pixels' disparities spread over the whole range up to
+            ``max_disparity``. Drawn only when strictly between 0 and 1.
+        foliage_prob: probability that a foreground object is foliage: thin branches with clusters of
+            small leaves, with the background showing through it (large, fragmented occlusions).
+        The camera model (only if photometric; the defaults are rounds one to three's, draw for draw):
+        gamma_range: per-view gamma, log-uniform in [lo, hi].
+        noise_range: per-view Gaussian noise σ (in [0, 1] units), uniform in [lo, hi].
+        shot_noise: signal-dependent noise, σ² = k·v, k uniform in [lo, hi] per view; (0, 0): none.
+        blur_range: σ of the slight blur (``blur_prob``), px, uniform in [lo, hi].
+        vignetting: strength of the lens falloff 1 - s·r⁴ (r = 1 at the image corners), with s up
+            to this value and the two lenses within 10 % of each other; 0: none.
+        bayer_prob: probability that both views go through an RGGB Bayer mosaic and OpenCV's
+            bilinear demosaicing, as a raw sensor's pipeline does (colour fringes at edges).
     """
 
     height: int = 128
@@ -68,17 +85,34 @@ class SyntheticConfig:
     supersample: int = 4
     jpeg_mode: JpegMode = "independent"
     photo_sources: tuple[str, ...] = ("skimage",)
+    fill_prob: float = 0.0
+    foliage_prob: float = 0.0
+    gamma_range: tuple[float, float] = (0.8, 1.25)
+    noise_range: tuple[float, float] = (0.0, 0.02)
+    shot_noise: tuple[float, float] = (0.0, 0.0)
+    blur_range: tuple[float, float] = (0.3, 0.8)
+    vignetting: float = 0.0
+    bayer_prob: float = 0.0
 
     def __post_init__(self) -> None:
         if self.height < 8 or self.width < 8:
             raise ValueError(f"image too small: {self.height}x{self.width}")
         if not 0 <= self.min_disparity < self.max_disparity:
-            raise ValueError(
-                f"need 0 <= min_disparity < max_disparity, got {self.min_disparity}, {self.max_disparity}"
-            )
+            raise ValueError(f"need 0 <= min_disparity < max_disparity, got {self.min_disparity}, {self.max_disparity}")
         if not 0 <= self.min_objects <= self.max_objects:
             raise ValueError(f"bad object count range [{self.min_objects}, {self.max_objects}]")
-        for name in ("textureless_prob", "repetitive_prob", "blur_prob", "photo_prob", "curved_prob", "jpeg_prob"):
+        probabilities = (
+            "textureless_prob",
+            "repetitive_prob",
+            "blur_prob",
+            "photo_prob",
+            "curved_prob",
+            "jpeg_prob",
+            "foliage_prob",
+            "fill_prob",
+            "bayer_prob",
+        )
+        for name in probabilities:
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be a probability in [0, 1], got {getattr(self, name)}")
         if not 0.0 <= self.view_light < 1.0 or not 0.0 <= self.blur_asym < 1.0:
@@ -89,5 +123,12 @@ class SyntheticConfig:
             raise ValueError(f"supersample must be in [1, 64], got {self.supersample}")
         if self.jpeg_mode not in ("independent", "paired"):
             raise ValueError(f"jpeg_mode must be 'independent' or 'paired', got {self.jpeg_mode!r}")
+        for name, low in (("gamma_range", 1e-3), ("noise_range", 0.0), ("shot_noise", 0.0), ("blur_range", 1e-3)):
+            lo_hi = tuple(float(v) for v in getattr(self, name))
+            if len(lo_hi) != 2 or not low <= lo_hi[0] <= lo_hi[1]:
+                raise ValueError(f"{name} must be [lo, hi] with {low} <= lo <= hi, got {getattr(self, name)}")
+            object.__setattr__(self, name, lo_hi)
+        if not 0.0 <= self.vignetting < 1.0:
+            raise ValueError(f"vignetting must lie in [0, 1), got {self.vignetting}")
         # a YAML list becomes the validated tuple (unknown names fail here, not in a data worker)
         object.__setattr__(self, "photo_sources", normalize_sources(self.photo_sources))

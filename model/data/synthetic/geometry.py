@@ -23,7 +23,19 @@ import numpy as np
 from model.data.synthetic.config import SyntheticConfig
 from model.data.synthetic.textures import make_texture
 
-__all__ = ["Blob", "ConvexPolygon", "Ellipse", "Everywhere", "Layer", "Shape", "curve", "scene_layers"]
+__all__ = [
+    "Blob",
+    "ConvexPolygon",
+    "Ellipse",
+    "Everywhere",
+    "Foliage",
+    "Layer",
+    "Scaled",
+    "Shape",
+    "curve",
+    "foliage",
+    "scene_layers",
+]
 
 
 class Shape(Protocol):
@@ -82,6 +94,92 @@ class Blob:
             r += a * np.cos((k + 2) * theta + p)
         r *= self.radius
         return dx * dx + dy * dy <= r * r
+
+
+@dataclass
+class Scaled:
+    """``shape`` scaled by ``factor`` about (cx, cy): how the "fill" layout makes near objects big."""
+
+    shape: Shape
+    cx: float
+    cy: float
+    factor: float
+
+    def contains(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return self.shape.contains(self.cx + (x - self.cx) / self.factor, self.cy + (y - self.cy) / self.factor)
+
+
+#: sub-pixel resolution of a rasterised outline (:class:`Foliage`): 1/8 px
+_RASTER = 8
+
+
+@dataclass
+class Foliage:
+    """Thin branches and clusters of small leaves, rasterised once at 1/8 px.
+
+    ``mask`` is bool (H·8, W·8) over the canvas; a point (x, y) is inside when its 1/8-px cell is.
+    The renderers ask for integer rows and sub-pixel columns, and the outline is far too fragmented
+    (hundreds of leaves) for a per-primitive test at every sub-sample.
+    """
+
+    mask: np.ndarray
+
+    def contains(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        x, y = np.broadcast_arrays(np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64))
+        rows, cols = self.mask.shape
+        xi = np.floor(x * _RASTER + 0.5).astype(np.int64)
+        yi = np.floor(y * _RASTER + 0.5).astype(np.int64)
+        inside = (xi >= 0) & (xi < cols) & (yi >= 0) & (yi < rows)
+        out = np.zeros(x.shape, dtype=bool)
+        out[inside] = self.mask[yi[inside], xi[inside]]
+        return out
+
+
+def foliage(rng: np.random.Generator, cx: float, cy: float, radius: float, h: int, canvas_w: int) -> Foliage:
+    """A plant around (cx, cy) of about ``radius`` px: 2-5 branches from a stem, leaves along them.
+
+    Branches are random walks 1-3 px wide; leaves are ellipses of 1.5-6 px half-axes, so gaps of a
+    few pixels let the background show through everywhere: the large, fragmented occlusions of
+    foliage and fences in front of a far wall.
+    """
+    import cv2
+
+    s = _RASTER
+    mask = np.zeros((h * s, canvas_w * s), dtype=np.uint8)
+    shift = 3  # cv2's fixed-point sub-pixel bits: coordinates are given in 1/8 of a mask cell
+
+    def pt(x: float, y: float) -> tuple[int, int]:
+        return round(x * s * (1 << shift)), round(y * s * (1 << shift))
+
+    base_x, base_y = cx + rng.uniform(-0.3, 0.3) * radius, cy + rng.uniform(0.3, 1.0) * radius
+    leaf_scale = float(rng.uniform(2.0, 7.0))
+    for _ in range(int(rng.integers(2, 6))):
+        x, y = base_x, base_y
+        angle = -np.pi / 2 + rng.uniform(-1.0, 1.0)
+        width = float(rng.uniform(1.0, 3.0))
+        step = max(2.0, radius / 8.0)
+        for _ in range(int(rng.integers(6, 14))):
+            angle += rng.uniform(-0.5, 0.5)
+            nx, ny = x + step * np.cos(angle), y + step * np.sin(angle)
+            cv2.line(mask, pt(x, y), pt(nx, ny), 1, max(1, round(width * s)), cv2.LINE_8, shift)
+            for _ in range(int(rng.integers(2, 8))):
+                lx, ly = nx + rng.normal(0, step * 0.6), ny + rng.normal(0, step * 0.6)
+                axes = (leaf_scale * rng.uniform(0.6, 1.2), leaf_scale * rng.uniform(0.3, 0.7))
+                cv2.ellipse(
+                    mask,
+                    pt(lx, ly),
+                    (int(axes[0] * s * (1 << shift)), int(axes[1] * s * (1 << shift))),
+                    float(rng.uniform(0, 180)),
+                    0,
+                    360,
+                    1,
+                    -1,
+                    cv2.LINE_8,
+                    shift,
+                )
+            x, y = nx, ny
+            width *= 0.85
+    return Foliage(mask.astype(bool))
 
 
 @dataclass
@@ -154,10 +252,7 @@ def _random_shape(rng: np.random.Generator, h: int, w: int) -> tuple[Shape, floa
         px, py = -uy, ux
         corners = [(-1, -1), (1, -1), (1, 1), (-1, 1)]
         verts = np.array(
-            [
-                [cx + s * half_len * ux + t * half_w * px, cy + s * half_len * uy + t * half_w * py]
-                for s, t in corners
-            ]
+            [[cx + s * half_len * ux + t * half_w * px, cy + s * half_len * uy + t * half_w * py] for s, t in corners]
         )
         # make the order counter-clockwise in (x right, y down) axes for the half-plane test
         area = 0.5 * np.sum(verts[:, 0] * np.roll(verts[:, 1], -1) - np.roll(verts[:, 0], -1) * verts[:, 1])
@@ -177,6 +272,8 @@ def scene_layers(rng: np.random.Generator, cfg: SyntheticConfig, canvas_w: int) 
     h, w = cfg.height, cfg.width
     dmin, dmax = cfg.min_disparity, cfg.max_disparity
     span = dmax - dmin
+    if cfg.fill_prob >= 1.0 or (cfg.fill_prob > 0 and rng.uniform() < cfg.fill_prob):
+        return _fill_layers(rng, cfg, canvas_w)
     # background: disparity at the top-left corner, plus a vertical (ground-like) and horizontal slope
     far = dmin + span * rng.uniform(0.0, 0.3)
     down = span * rng.uniform(0.0, 0.4) if rng.uniform() < 0.6 else span * rng.uniform(-0.05, 0.1)
@@ -198,12 +295,62 @@ def scene_layers(rng: np.random.Generator, cfg: SyntheticConfig, canvas_w: int) 
         x0, y0 = rng.uniform(0, canvas_w), rng.uniform(0, h)
         layers[0] = curve(rng, layers[0], x0, y0, 0.5 * max(canvas_w, h), cfg, canvas_w)
 
+    _add_objects(rng, cfg, canvas_w, layers, fill=False)
+    return layers
+
+
+def _fill_layers(rng: np.random.Generator, cfg: SyntheticConfig, canvas_w: int) -> list[Layer]:
+    """The "fill" layout: disparities spread over the whole range, near things big.
+
+    The background is a ground plane from far (top row) to near (bottom row) seven times in ten,
+    otherwise a wall at any depth of the range's lower 80 %; objects are then scaled by
+    0.6 + 1.4·(d - min)/(max - min) about their centre, so the nearest are about three times the
+    size of the farthest, as in a real view, and the near end of the range covers many pixels.
+    """
+    h = cfg.height
+    dmin, dmax = cfg.min_disparity, cfg.max_disparity
+    span = dmax - dmin
+    if rng.uniform() < 0.7:
+        far = dmin + span * rng.uniform(0.0, 0.15)
+        near = dmin + span * rng.uniform(0.5, 0.97)
+    else:
+        far = dmin + span * rng.uniform(0.0, 0.8)
+        near = far + span * rng.uniform(-0.05, 0.1)
+    c = (near - far) / h
+    b = span * rng.uniform(-0.1, 0.1) / canvas_w
+    corners = np.array([far + b * x + c * y for x in (0, canvas_w) for y in (0, h)])
+    a = far + max(0.0, dmin - corners.min())
+    corners = corners + (a - far)
+    if corners.max() >= dmax:  # the sideways slope pushed a corner out of range: drop it
+        b, a = 0.0, min(a, dmin + 0.97 * span - max(0.0, c * h))
+    tex, textured = make_texture(rng, h, canvas_w, cfg)
+    layers = [Layer(Everywhere(), float(a), float(b), float(c), tex, textured)]
+    if cfg.curved_prob > 0 and rng.uniform() < cfg.curved_prob:
+        x0, y0 = rng.uniform(0, canvas_w), rng.uniform(0, h)
+        layers[0] = curve(rng, layers[0], x0, y0, 0.5 * max(canvas_w, h), cfg, canvas_w)
+    _add_objects(rng, cfg, canvas_w, layers, fill=True)
+    return layers
+
+
+def _add_objects(
+    rng: np.random.Generator, cfg: SyntheticConfig, canvas_w: int, layers: list[Layer], fill: bool
+) -> None:
+    """Append `min_objects`..`max_objects` foreground layers, each in front of the background;
+    ``fill``: scaled with their disparity (the "fill" layout)."""
+    h, w = cfg.height, cfg.width
+    dmin, dmax = cfg.min_disparity, cfg.max_disparity
+    span = dmax - dmin
     n_obj = int(rng.integers(cfg.min_objects, cfg.max_objects + 1))
     for _ in range(n_obj):
         shape, cx, cy, radius = _random_shape(rng, h, w)
         bg = float(layers[0].disparity(cx, cy))
         lo = min(float(bg) + 1.0, dmax - 2.0)
         d_c = rng.uniform(lo, dmin + 0.97 * span) if lo < dmin + 0.97 * span else lo
+        if fill:
+            factor = 0.6 + 1.4 * (d_c - dmin) / span
+            shape, radius = Scaled(shape, cx, cy, factor), radius * factor
+        if cfg.foliage_prob > 0 and rng.uniform() < cfg.foliage_prob:
+            shape = foliage(rng, cx, cy, radius, h, canvas_w)
         # slant limited so the disparity over the object's extent stays within range
         margin = max(0.0, min(d_c - dmin, dmax - 1e-3 - d_c))
         max_slope = min(0.25, margin / max(radius * 1.5, 1.0))
@@ -215,7 +362,6 @@ def scene_layers(rng: np.random.Generator, cfg: SyntheticConfig, canvas_w: int) 
         if cfg.curved_prob > 0 and rng.uniform() < cfg.curved_prob:
             layer = curve(rng, layer, cx, cy, radius, cfg, canvas_w)
         layers.append(_within_range(layer, cx, cy, cfg))
-    return layers
 
 
 def _within_range(layer: Layer, cx: float, cy: float, cfg: SyntheticConfig) -> Layer:

@@ -1,23 +1,81 @@
-"""What each camera does to its view after the scene is rendered: gain, gamma and noise, a slight blur
-(``blur_asym`` apart between the views), a smooth illumination field of its own (``view_light``), and
-JPEG compression (``jpeg_prob``, per view or paired). All of it can be switched off
+"""What each camera does to its view after the scene is rendered: gain, gamma and noise (Gaussian, and
+signal-dependent shot noise), a slight blur (``blur_asym`` apart between the views), a smooth
+illumination field of its own (``view_light``), the lens's vignetting, a Bayer mosaic demosaiced,
+and JPEG compression (``jpeg_prob``, per view or paired). All of it can be switched off
 (``photometric=False``) to test geometry."""
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["blur", "gain_gamma_noise", "illumination", "jpeg", "maybe_jpeg", "maybe_jpeg_pair", "to_uint8"]
+__all__ = [
+    "bayer_demosaic",
+    "blur",
+    "gain_gamma_noise",
+    "illumination",
+    "jpeg",
+    "lens_vignetting",
+    "maybe_jpeg",
+    "maybe_jpeg_pair",
+    "to_uint8",
+]
 
 
-def gain_gamma_noise(rng: np.random.Generator, img: np.ndarray) -> np.ndarray:
-    """Per-camera gain (global and per channel), gamma and Gaussian noise; float in [0, 1]."""
+def gain_gamma_noise(
+    rng: np.random.Generator,
+    img: np.ndarray,
+    gamma_range: tuple[float, float] = (0.8, 1.25),
+    noise_range: tuple[float, float] = (0.0, 0.02),
+    shot_noise: tuple[float, float] = (0.0, 0.0),
+) -> np.ndarray:
+    """Per-camera gain (global and per channel), gamma and noise; float (H, W, 3) in [0, 1] in and out.
+
+    Gamma is log-uniform in ``gamma_range``; Gaussian noise σ uniform in ``noise_range``; with
+    ``shot_noise`` (k uniform in it, drawn only when its upper end is > 0) a signal-dependent term of
+    variance k·v is added as a photon-limited sensor has. The defaults draw exactly rounds one to
+    three's numbers.
+    """
     gain = rng.uniform(0.75, 1.25) * rng.uniform(0.93, 1.07, size=3)
-    gamma = float(np.exp(rng.uniform(np.log(0.8), np.log(1.25))))
+    gamma = float(np.exp(rng.uniform(np.log(gamma_range[0]), np.log(gamma_range[1]))))
     out = np.clip(img * gain[None, None, :].astype(np.float32), 0.0, 1.0) ** gamma
-    sigma = rng.uniform(0.0, 0.02)
+    sigma = rng.uniform(*noise_range)
     out = out + rng.standard_normal(out.shape).astype(np.float32) * np.float32(sigma)
+    if shot_noise[1] > 0:
+        k = rng.uniform(*shot_noise)
+        signal = np.clip(out, 0.0, 1.0)
+        out = out + rng.standard_normal(out.shape).astype(np.float32) * np.sqrt(np.float32(k) * signal)
     return np.asarray(out, dtype=np.float32)
+
+
+def lens_vignetting(h: int, w: int, strength: float) -> np.ndarray:
+    """A lens's radial falloff 1 - strength·r⁴, (h, w) float32, r = 1 at the image corners.
+
+    Unlike :func:`illumination` (a random field per view), this is the optics of the camera: centred,
+    smooth and nearly the same in both views of a rig.
+    """
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    u = (xx - (w - 1) / 2.0) / ((w - 1) / 2.0 if w > 1 else 1.0)
+    v = (yy - (h - 1) / 2.0) / ((h - 1) / 2.0 if h > 1 else 1.0)
+    r2 = (u * u + v * v) / 2.0
+    return np.asarray(1.0 - strength * r2 * r2, dtype=np.float32)
+
+
+def bayer_demosaic(img: np.ndarray) -> np.ndarray:
+    """A uint8 (H, W, 3) RGB view sampled through an RGGB Bayer mosaic and demosaiced bilinearly.
+
+    A raw camera keeps one colour per photosite and interpolates the other two: colour fringes at
+    edges and a loss of chroma resolution that no rendered view has.
+    """
+    import cv2
+
+    h, w = img.shape[:2]
+    mosaic = np.empty((h, w), dtype=np.uint8)
+    mosaic[0::2, 0::2] = img[0::2, 0::2, 0]  # R
+    mosaic[0::2, 1::2] = img[0::2, 1::2, 1]  # G
+    mosaic[1::2, 0::2] = img[1::2, 0::2, 1]  # G
+    mosaic[1::2, 1::2] = img[1::2, 1::2, 2]  # B
+    # OpenCV names Bayer patterns by the second row's first two pixels: RGGB is its "BayerBG"
+    return np.ascontiguousarray(cv2.cvtColor(mosaic, cv2.COLOR_BayerBG2RGB))
 
 
 def blur(img: np.ndarray, sigma: float) -> np.ndarray:

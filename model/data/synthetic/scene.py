@@ -11,9 +11,11 @@ import numpy as np
 from model.data.synthetic.config import SyntheticConfig
 from model.data.synthetic.geometry import scene_layers
 from model.data.synthetic.photometry import (
+    bayer_demosaic,
     blur,
     gain_gamma_noise,
     illumination,
+    lens_vignetting,
     maybe_jpeg,
     maybe_jpeg_pair,
     to_uint8,
@@ -63,15 +65,22 @@ def generate_scene(cfg: SyntheticConfig, rng: np.random.Generator) -> SyntheticS
 
     if cfg.photometric:
         if rng.uniform() < cfg.blur_prob:
-            sigma = float(rng.uniform(0.3, 0.8))
+            sigma = float(rng.uniform(*cfg.blur_range))
             sigma_r = sigma * float(rng.uniform(1.0 - cfg.blur_asym, 1.0 + cfg.blur_asym)) if cfg.blur_asym else sigma
             left, right = blur(left, sigma), blur(right, sigma_r)
         if cfg.view_light > 0:
             left = left * illumination(rng, h, w, cfg.view_light)[..., None]
             right = right * illumination(rng, h, w, cfg.view_light)[..., None]
-        left = gain_gamma_noise(rng, left)
-        right = gain_gamma_noise(rng, right)
+        if cfg.vignetting > 0:
+            strength = float(rng.uniform(0.5, 1.0)) * cfg.vignetting
+            left = left * lens_vignetting(h, w, strength)[..., None]
+            right = right * lens_vignetting(h, w, strength * float(rng.uniform(0.9, 1.1)))[..., None]
+        noise = {"gamma_range": cfg.gamma_range, "noise_range": cfg.noise_range, "shot_noise": cfg.shot_noise}
+        left = gain_gamma_noise(rng, left, **noise)
+        right = gain_gamma_noise(rng, right, **noise)
     left_u8, right_u8 = to_uint8(left), to_uint8(right)
+    if cfg.photometric and cfg.bayer_prob > 0 and rng.uniform() < cfg.bayer_prob:
+        left_u8, right_u8 = bayer_demosaic(left_u8), bayer_demosaic(right_u8)
     if cfg.photometric and cfg.jpeg_prob > 0:
         if cfg.jpeg_mode == "paired":
             left_u8, right_u8 = maybe_jpeg_pair(rng, left_u8, right_u8, cfg.jpeg_prob)
