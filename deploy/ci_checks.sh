@@ -17,8 +17,9 @@ step() { echo "== deploy: $*"; }
 apt_needed=()
 command -v nginx >/dev/null || [ -x /usr/sbin/nginx ] || apt_needed+=(nginx)
 command -v promtool >/dev/null && command -v prometheus >/dev/null || apt_needed+=(prometheus)
-# photographs for the synthetic scenes' textures (model/data/photo_sources.py, docs/textures.md): data only
-for wallpapers in lomiri-wallpapers-16.04 mate-backgrounds plasma-workspace-wallpapers; do
+# photographs for the synthetic scenes' textures (model/data/photo_sources.py, docs/textures.md): data
+# only; opencv-doc's samples are the held-out source of the "new camera" set (configs/heldout.yaml)
+for wallpapers in lomiri-wallpapers-16.04 mate-backgrounds plasma-workspace-wallpapers opencv-doc; do
     dpkg-query -W -f='${Status}' "$wallpapers" 2>/dev/null | grep -q "ok installed" || apt_needed+=("$wallpapers")
 done
 if [ "${#apt_needed[@]}" -gt 0 ]; then

@@ -16,7 +16,7 @@ printf '%-12s %-28s %s\n' promtool "prometheus $(deb prometheus)" "$(first promt
 printf '%-12s %-28s %s\n' docker "docker.io $(deb docker.io)" "$(first docker --version)"
 printf '%-12s %-28s %s\n' debootstrap "debootstrap $(deb debootstrap)" "-"
 printf '%-12s %-28s %s\n' openssl "openssl $(deb openssl)" "$(first openssl version)"
-for wallpapers in lomiri-wallpapers-16.04 mate-backgrounds plasma-workspace-wallpapers; do
+for wallpapers in lomiri-wallpapers-16.04 mate-backgrounds plasma-workspace-wallpapers opencv-doc; do
     printf '%-12s %-28s %s\n' textures "$wallpapers $(deb "$wallpapers")" "-"
 done
 printf '%-12s %-28s %s\n' kubectl "-" "$(kubectl version --client 2>/dev/null | head -n 1)"

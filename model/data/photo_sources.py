@@ -4,7 +4,10 @@ used, the sha256 of each as the pinned package version ships it, and its licence
 * ``skimage`` (the default, 18 photographs): scikit-image's ``skimage/data``, the bank of round two;
 * ``lomiri`` (14): Debian ``lomiri-wallpapers-16.04``, photographs by named photographers (CC);
 * ``mate`` (12): the nature set of Debian ``mate-backgrounds``;
-* ``plasma`` (11): the photographs among Debian ``plasma-workspace-wallpapers``.
+* ``plasma`` (11): the photographs among Debian ``plasma-workspace-wallpapers``;
+* ``opencv`` (18, **held out**): the photographs among Debian ``opencv-doc``'s sample data. No
+  training recipe may use it (:func:`training_sources`, checked by :class:`model.train.TrainConfig`):
+  it textures the held-out "new camera" domain, whose scores must not have seen its photographs.
 
 Sources other than ``skimage`` are opt-in (``sources=`` in :mod:`model.data.photos`, the
 generator's ``photo_sources`` upstream). Only data lives here (and the names' validation): loading,
@@ -30,6 +33,7 @@ __all__ = [
     "PhotoSourceMissingError",
     "normalize_sources",
     "package_dir",
+    "training_sources",
 ]
 
 
@@ -65,6 +69,7 @@ class PhotoSource:
         max_side: the longer side is reduced to this (area averaging) as a photograph is loaded;
             None keeps the shipped size (scikit-image's, unchanged since round two).
         licence_text: where the licence texts live on an installed system.
+        held_out: for evaluation only: a training stream must never draw from it.
     """
 
     name: str
@@ -76,6 +81,7 @@ class PhotoSource:
     files: tuple[PhotoFile, ...]
     max_side: int | None
     licence_text: str
+    held_out: bool = False
 
 
 def package_dir(module: str, *sub: str) -> list[Path]:
@@ -306,6 +312,35 @@ _PLASMA = (
     _plasma("summer_1am", "c868b50789591dd42910153c768053f1ba0a98cb36bbfc2b7a96a1045d0477f8", "Risto Saukonpää"),
 )
 
+
+def _opencv(name: str, sha256: str) -> PhotoFile:
+    return PhotoFile(name, sha256, "BSD-3-Clause (OpenCV's data/*, Debian's copyright file)")
+
+
+# opencv-doc's samples/data, photographs only. Left out: aloe*, tsukuba and rubberwhale (Middlebury
+# stereo and flow frames), left*/right*.jpg (a stereo calibration rig), HappyFish and the logos
+# (drawings), smarties (a render), and the text, digit and chessboard figures.
+_OPENCV = (
+    _opencv("aero1.jpg", "d9a69191f6e3642ea361bc3c62e677b2f40fe6534b78da540f4155e0734b59ef"),
+    _opencv("aero3.jpg", "1c407146f8762b3b14a7953ff9bc4c01ed64c467d7277122e769bf7e816017a4"),
+    _opencv("apple.jpg", "e86879de3d9a807dedc742a8f464f39e6b74bbb531a1fba3583155d94997d1cd"),
+    _opencv("baboon.jpg", "1a1dd18d78eec44420af3b0b7f08ee3d41c982916cae3ce203d7ff35d754cc0f"),
+    _opencv("basketball1.png", "ba06f6701f7260998b430c39b6557f775497e6ce7b1a74f0b7ea6af371bf54a6"),
+    _opencv("board.jpg", "4c9a24ba67138ad5486d550f586cc5dd1161be112f1c1bea336d6c550cdf255f"),
+    _opencv("building.jpg", "742a1baad62ac82e91e718e77eedf7e85c2eddc4badfb8c87c6cbc86c45a8b07"),
+    _opencv("butterfly.jpg", "34a99716b78ded10eae87b4880de739d3e68cc7dd1a96812bb28f469d5eeaea8"),
+    _opencv("ela_original.jpg", "b55798b35e2dcb24675f0865a2442d0e4887eeb6aff322ecb1968d936cc23e7f"),
+    _opencv("fruits.jpg", "9c031d80a1c52da5eca790db896baffec6a7e52bf786cdb7bbfca5c7f880e6a1"),
+    _opencv("graf1.png", "1504b769303c7bde00fa578eeaad3c68e02aceabeb1242e556f1f8d19e4bdea5"),
+    _opencv("home.jpg", "23b8cf46a1965d0ec33459b875aed43187802834db49e0daa9fa2cc842e9d8d2"),
+    _opencv("leuvenA.jpg", "b2977cdbd9fb3f94dadd6f76cf586d145676deb8a22b5f0f42149d21c058c09f"),
+    _opencv("licenseplate_motion.jpg", "ea6fa9cea75df91bec656d1d3b903111a9c0708c6a3b88f405a5156de38ff9d6"),
+    _opencv("messi5.jpg", "1d570e49654e84c7a943918537bd9e5e1ef82920152e147c834006e235be97c9"),
+    _opencv("orange.jpg", "152c20d2f380ac985de25e474e1a5f06ed34b932191342099b8272a63a15a079"),
+    _opencv("squirrel_cls.jpg", "20bb6e8ae96918a36c9886b6d48e54eedeb3948591e1485c206bc1dc60c8dc8b"),
+    _opencv("stuff.jpg", "21cd00afbdd0727f445dd91c0a09633e6345ed5b05a3d2355453a1f3c314c6c5"),
+)
+
 # wallpapers are 1.3-5.3k pixels wide: reduced on load to about the size of scikit-image's photographs
 # (0.4-1.4k), so that a 128×256 canvas at the texture scales (0.35-1.8 photo pixels per pixel) sees
 # structure rather than a blurred patch of sky, and a worker holds ~5 MB per photograph, not ~100 MB
@@ -358,6 +393,18 @@ PHOTO_SOURCES: dict[str, PhotoSource] = {
             max_side=_WALLPAPER_SIDE,
             licence_text="/usr/share/doc/plasma-workspace-wallpapers/copyright; each wallpaper's metadata.json",
         ),
+        PhotoSource(
+            "opencv",
+            "Debian opencv-doc 4.6.0+dfsg-12",
+            "apt-get install --no-install-recommends opencv-doc",
+            pypi=None,
+            debian="opencv-doc",
+            roots=lambda: [Path("/usr/share/doc/opencv-doc/examples/data")],
+            files=_OPENCV,
+            max_side=None,
+            licence_text="/usr/share/doc/opencv-doc/copyright (Files: data/*)",
+            held_out=True,
+        ),
     )
 }
 
@@ -378,3 +425,15 @@ def normalize_sources(sources: Iterable[str] | str) -> tuple[str, ...]:
     if len(set(names)) != len(names):
         raise ValueError(f"photo sources named twice: {list(names)}")
     return tuple(n for n in PHOTO_SOURCES if n in names)
+
+
+def training_sources(sources: Iterable[str] | str) -> tuple[str, ...]:
+    """:func:`normalize_sources` for a training stream: a held-out source is refused (ValueError)."""
+    names = normalize_sources(sources)
+    held = [n for n in names if PHOTO_SOURCES[n].held_out]
+    if held:
+        raise ValueError(
+            f"photo source(s) {held} are held out for evaluation (the new-camera domain): "
+            "no training stream may draw from them"
+        )
+    return names

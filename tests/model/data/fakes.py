@@ -14,7 +14,7 @@ from model.data import photos
 from model.data.photos import PHOTO_SOURCES, PhotoFile, PhotoSource, PhotoSourceMissingError
 from tests.conftest import require_system
 
-COUNTS = {"skimage": 18, "lomiri": 14, "mate": 12, "plasma": 11}
+COUNTS = {"skimage": 18, "lomiri": 14, "mate": 12, "plasma": 11, "opencv": 18}
 
 
 def need_source(name: str) -> None:

@@ -8,15 +8,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from model.data.photos import PHOTO_SOURCES, check_not_stereo_view, normalize_sources, photo_texture
-from tests.model.data.fakes import COUNTS
+from model.data.photo_sources import training_sources
+from model.data.photos import PHOTO_SOURCES, check_not_stereo_view, load_photos, normalize_sources, photo_texture
+from model.train import TrainConfig
+from tests.model.data.fakes import COUNTS, need_source
 
 REPO = Path(__file__).resolve().parents[3]
 
 
 def test_the_registry() -> None:
     assert {n: len(s.files) for n, s in PHOTO_SOURCES.items()} == COUNTS
-    assert sum(COUNTS.values()) - COUNTS["skimage"] == 37
+    # the training bank beyond scikit-image's (round three's 55 photographs), and the held-out source
+    training = {n for n, s in PHOTO_SOURCES.items() if not s.held_out}
+    assert sum(COUNTS[n] for n in training) - COUNTS["skimage"] == 37
+    assert [n for n, s in PHOTO_SOURCES.items() if s.held_out] == ["opencv"]
     for name, source in PHOTO_SOURCES.items():
         assert source.name == name and source.install and source.package and source.licence_text
         assert source.pypi is not None or source.debian is not None
@@ -46,3 +51,26 @@ def test_source_names_are_checked() -> None:
             normalize_sources(bad)
     with pytest.raises(ValueError, match="known: skimage"):
         photo_texture(np.random.default_rng(0), 8, 8, sources=("imagenet",))
+
+
+def test_a_held_out_source_never_textures_a_training_stream() -> None:
+    """The new-camera set's photographs must not be in any training stream: refused by name, in a
+    plain spec and inside a concat, while evaluation specs may use them."""
+    assert training_sources(["skimage", "mate"]) == ("skimage", "mate")
+    with pytest.raises(ValueError, match="held out"):
+        training_sources(["skimage", "opencv"])
+    spec = {"type": "synthetic", "length": 4, "photo_prob": 0.5, "photo_sources": ["opencv"]}
+    with pytest.raises(ValueError, match="held out"):
+        TrainConfig(train=spec, max_steps=1)
+    with pytest.raises(ValueError, match="held out"):
+        TrainConfig(train={"type": "concat", "parts": [{"type": "synthetic", "length": 1}, spec]}, max_steps=1)
+    TrainConfig(train={**spec, "photo_sources": ["skimage"]}, val=spec, max_steps=1)  # validation may
+
+
+def test_the_held_out_photographs_load() -> None:
+    need_source("opencv")
+    photos = load_photos(("opencv",))
+    assert len(photos) == COUNTS["opencv"]
+    assert all(p.image.dtype == np.float32 and p.image.ndim == 3 and p.image.shape[2] == 3 for p in photos)
+    names = {p.path for p in photos}
+    assert not any(n.startswith(("aloe", "tsukuba", "rubberwhale", "left", "right")) for n in names)
