@@ -39,7 +39,7 @@ from model.evaluate.baselines import SGBMMatcher
 from model.evaluate.loop import Method, evaluate
 from model.evaluate.report import format_table, write_outputs
 
-__all__ = ["main"]
+__all__ = ["cfnet_method", "main"]
 
 
 def _checkpoint_activation(path: str) -> str | None:
@@ -54,7 +54,7 @@ def _checkpoint_activation(path: str) -> str | None:
     return None
 
 
-def _cfnet_method(
+def cfnet_method(
     checkpoint: str | None,
     max_disparity: int,
     activation: str | None,
@@ -120,12 +120,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             methods[name] = SGBMMatcher(max_disparity=a.max_disparity, block_size=a.sgbm_block)
             notes[name] = {"num_disparities": math.ceil(a.max_disparity / 16.0) * 16}
         elif m == "random":
-            fn, info = _cfnet_method(None, a.max_disparity, a.activation, a.device, a.threads, a.seed)
+            fn, info = cfnet_method(None, a.max_disparity, a.activation, a.device, a.threads, a.seed)
             name = f"cfnet-random(seed{a.seed})"
             methods[name], notes[name] = fn, info
         elif m.startswith("cfnet="):
             path = m.split("=", 1)[1]
-            fn, info = _cfnet_method(path, a.max_disparity, a.activation, a.device, a.threads, a.seed)
+            fn, info = cfnet_method(path, a.max_disparity, a.activation, a.device, a.threads, a.seed)
             name = f"cfnet({Path(path).name})"
             methods[name], notes[name] = fn, info
         else:
