@@ -17,6 +17,7 @@ import yaml
 
 from model.config import Activation, CFNetConfig
 from model.data.augment import AugmentConfig
+from model.data.photo_sources import training_sources
 
 __all__ = ["Precision", "StepSchedule", "TrainConfig", "load_config"]
 
@@ -56,6 +57,9 @@ class TrainConfig:
             loss for each stage of ``subpixel_stages``; 0 (default): the reference loss exactly, and
             the stage distributions are not even returned. docs/training.md gives the measured 0.7.
         subpixel_stages: the stages it supervises: "s2" (1/2, the final output) and/or "s3" (1/4).
+        invariance_weight: λ of the ITSA-style feature-invariance term
+            (:mod:`model.train.invariance`); 0 (default): off, nothing extra is computed.
+        invariance_eps: ε, the size of its shortcut perturbation per pixel (normalised units).
     """
 
     name: str = "run"
@@ -89,6 +93,8 @@ class TrainConfig:
     out_dir: str | None = None
     subpixel_weight: float = 0.0
     subpixel_stages: list[str] = field(default_factory=lambda: ["s2"])
+    invariance_weight: float = 0.0
+    invariance_eps: float = 0.5
 
     def __post_init__(self) -> None:
         CFNetConfig(max_disparity=self.max_disparity, activation=self.activation)  # validates both
@@ -101,6 +107,11 @@ class TrainConfig:
         if self.schedule_unit not in ("epoch", "step"):
             raise ValueError(f"schedule_unit must be 'epoch' or 'step', got {self.schedule_unit!r}")
         StepSchedule.parse(self.lr, self.lr_schedule)  # validates the string
+        _refuse_held_out(self.train)
+        if not (self.invariance_weight >= 0 and math.isfinite(self.invariance_weight)):
+            raise ValueError(f"invariance_weight must be finite and >= 0, got {self.invariance_weight}")
+        if not self.invariance_eps > 0:
+            raise ValueError(f"invariance_eps must be > 0, got {self.invariance_eps}")
         if not (self.subpixel_weight >= 0 and math.isfinite(self.subpixel_weight)):
             raise ValueError(f"subpixel_weight must be finite and >= 0, got {self.subpixel_weight}")
         if not self.subpixel_stages or not set(self.subpixel_stages) <= {"s2", "s3"}:
@@ -114,10 +125,19 @@ class TrainConfig:
         if self.augment is None:
             return None
         kw = dict(self.augment)
-        for key in ("crop", "occlusion_row_half", "occlusion_col_half"):
+        for key in ("crop", "occlusion_row_half", "occlusion_col_half", "saturation", "stretch"):
             if kw.get(key) is not None:
                 kw[key] = tuple(kw[key])
         return AugmentConfig(**kw)
+
+
+def _refuse_held_out(spec: dict[str, Any]) -> None:
+    """A training spec (and every part of a concat) may not texture scenes with a held-out source."""
+    if spec.get("type") == "concat":
+        for part in spec.get("parts", []):
+            _refuse_held_out(part)
+    elif spec.get("photo_sources") is not None:
+        training_sources(spec["photo_sources"])
 
 
 def _set_dotted(cfg: dict[str, Any], key: str, value: Any) -> None:

@@ -56,6 +56,7 @@ from model.losses import REFERENCE_WEIGHTS, cfnet_loss_terms, subpixel_loss
 from model.precision import cpu_bf16_native, cpu_isa_summary
 from model.preprocess import to_normalized_tensor
 from model.train.config import Precision, StepSchedule, TrainConfig
+from model.train.invariance import FEATURE, capture_features, feature_invariance_loss, shortcut_perturbed
 from model.train.validation import validate
 
 __all__ = ["CKPT_PATTERN", "Trainer", "find_latest_checkpoint"]
@@ -180,6 +181,8 @@ class Trainer:
         self.metrics_path = self.run_dir / "metrics.jsonl"
         # the last step's unweighted sub-pixel terms per stage (empty while subpixel_weight is 0)
         self.last_subpixel: dict[str, float] = {}
+        # the last step's unweighted feature-invariance term (None while invariance_weight is 0)
+        self.last_invariance: float | None = None
 
     # -- construction
 
@@ -266,12 +269,23 @@ class Trainer:
         dtype = self.autocast_dtype
         self.optimizer.zero_grad(set_to_none=True)
         sub_w = self.cfg.subpixel_weight
-        with torch.autocast(device_type=self.device.type, dtype=dtype, enabled=dtype is not None):
+        inv_w = self.cfg.invariance_weight
+        extractor: torch.nn.Module = self.net.feature_extraction  # type: ignore[assignment]
+        if inv_w > 0:  # the perturbed views first, from the weights before this step (ITSA's order)
+            eps = self.cfg.invariance_eps
+            perturbed = [shortcut_perturbed(extractor, v, eps) for v in (left, right)]
+        with contextlib.ExitStack() as stack:
+            stack.enter_context(torch.autocast(device_type=self.device.type, dtype=dtype, enabled=dtype is not None))
+            clean = stack.enter_context(capture_features(extractor)) if inv_w > 0 else []
             if sub_w > 0:
                 full = self.net.forward_train_with_distributions(left, right)  # type: ignore[operator]
                 outs = full.disparities
             else:  # the reference path, untouched: nothing extra is returned or computed
                 outs = self.net.forward_train(left, right)  # type: ignore[operator]
+        if inv_w > 0:
+            with torch.autocast(device_type=self.device.type, dtype=dtype, enabled=dtype is not None):
+                moved = [extractor(v)[FEATURE] for v in perturbed]
+            invariance = feature_invariance_loss([c.float() for c in clean[:2]], [m.float() for m in moved])
         terms = cfnet_loss_terms([o.float() for o in outs], gt, self.cfg.max_disparity)
         weights = torch.tensor(REFERENCE_WEIGHTS, dtype=terms.dtype, device=terms.device)
         loss = (terms * weights).sum()
@@ -282,6 +296,9 @@ class Trainer:
                 sub[stage] = subpixel_loss(dist.logits, dist.planes, gt, dist.scale, self.cfg.max_disparity)
             loss = loss + sub_w * torch.stack(list(sub.values())).sum()
             self.last_subpixel = {s: float(v.detach()) for s, v in sub.items()}
+        if inv_w > 0:
+            loss = loss + inv_w * invariance
+            self.last_invariance = float(invariance.detach())
         if not torch.isfinite(loss):
             logger.warning("step %d: non-finite loss %s, step skipped", self.step, float(loss))
             self.optimizer.zero_grad(set_to_none=True)
@@ -309,9 +326,7 @@ class Trainer:
         """Write a checkpoint (default: ``run_dir/checkpoint_<step>.ckpt``) and prune old ones."""
         target = path or self.run_dir / f"checkpoint_{self.step:06d}.ckpt"
         epoch = int(self.epoch_at(self.step))
-        wid = save_checkpoint(
-            target, self.net, self.optimizer, epoch=epoch, extra={"trainer": self.trainer_state()}
-        )
+        wid = save_checkpoint(target, self.net, self.optimizer, epoch=epoch, extra={"trainer": self.trainer_state()})
         logger.info("saved %s (step %d, weights id %s)", target, self.step, wid)
         if path is None:
             self._prune()
@@ -319,9 +334,7 @@ class Trainer:
         return target
 
     def _prune(self) -> None:
-        found = sorted(
-            (int(m.group(1)), p) for p in self.run_dir.iterdir() if (m := CKPT_PATTERN.search(p.name))
-        )
+        found = sorted((int(m.group(1)), p) for p in self.run_dir.iterdir() if (m := CKPT_PATTERN.search(p.name)))
         for _, p in found[: max(0, len(found) - self.cfg.keep_checkpoints)]:
             p.unlink()
 
@@ -356,9 +369,7 @@ class Trainer:
             with contextlib.suppress(ValueError):  # signals only install in the main thread
                 handlers[sig] = signal.signal(sig, self._on_signal)
         batches = self._loader()
-        bar = tqdm(
-            total=end, initial=self.step, desc=cfg.name, disable=not sys.stderr.isatty(), dynamic_ncols=True
-        )
+        bar = tqdm(total=end, initial=self.step, desc=cfg.name, disable=not sys.stderr.isatty(), dynamic_ncols=True)
         window: list[float] = []
         last: dict[str, float] = {}
         t_log = time.monotonic()
@@ -396,6 +407,8 @@ class Trainer:
                     }
                     if self.last_subpixel:  # beside the nine terms, unweighted, nats
                         record["subpixel"] = self.last_subpixel
+                    if self.last_invariance is not None:  # unweighted mean squared feature change
+                        record["invariance"] = self.last_invariance
                     self._log(record)
                     logger.info(
                         "step %d/%d loss %.4f (mean of %d) lr %.2e %.3f steps/s %s",
@@ -446,5 +459,3 @@ class Trainer:
         if self._stop_signal is not None:
             logger.warning("stopped by signal %d at step %d", self._stop_signal, self.step)
         return last
-
-

@@ -97,3 +97,82 @@ def test_half_resolution_scales_values_and_size() -> None:
     assert h.left.shape == (20, 30, 3) and h.disparity is not None
     assert set(np.unique(h.disparity)) <= {0.0, 5.0}
     assert h.disparity[0, 0] == 0.0
+
+
+def test_saturation_jitter_blends_with_grey() -> None:
+    from model.data.augment import saturation_jitter
+
+    img = _sample().left
+    assert np.array_equal(saturation_jitter(img, 1.0), img)
+    grey = saturation_jitter(img, 0.0)
+    assert np.abs(grey.astype(int) - grey[..., :1].astype(int)).max() <= 1  # three equal channels
+    vivid = saturation_jitter(img, 1.4).astype(float)
+    base = img.astype(float)
+    # more colourful: the channels spread further from their mean wherever nothing clipped
+    ok = (vivid > 0) & (vivid < 255)
+    spread = lambda a: np.abs(a - a.mean(axis=2, keepdims=True))  # noqa: E731
+    assert (spread(vivid)[ok.all(axis=2)] >= spread(base)[ok.all(axis=2)] - 1).all()
+
+
+def test_stretch_scales_disparity_with_x_only() -> None:
+    from model.data.augment import stretch
+
+    s = _sample(40, 60)
+    out = stretch(s, 1.5, 0.8)
+    assert out.left.shape == (32, 90, 3) and out.right.shape == (32, 90, 3) and out.disparity is not None
+    # nearest sampling: every value is an input value times 1.5, none invented between neighbours
+    nearest = np.abs(out.disparity.ravel()[:, None] / 1.5 - s.disparity.ravel()[None, :]).min(axis=1)
+    assert nearest.max() < 1e-4
+    invalid = StereoSample(s.left, s.right, np.zeros_like(s.disparity), "z")
+    assert not stretch(invalid, 1.3, 1.3).disparity.any()  # invalid stays invalid
+
+
+def test_vertical_shift_moves_rows_of_the_right_view() -> None:
+    from model.data.augment import vertical_shift
+
+    img = _sample().right
+    moved = vertical_shift(img, 1.0)
+    assert np.array_equal(moved[1:], img[:-1]) and np.array_equal(moved[0], img[0])
+    half = vertical_shift(img, 0.5).astype(int)
+    expected = (img[1:].astype(int) + img[:-1].astype(int)) / 2
+    assert np.abs(half[1:] - expected).max() <= 1
+
+
+def test_stretch_needs_a_crop_and_keeps_the_crop_size() -> None:
+    with pytest.raises(ValueError, match="crop"):
+        AugmentConfig(crop=None, stretch=(-0.2, 0.4))
+    cfg = AugmentConfig(chromatic=False, crop=(32, 48), occlusion_prob=0, stretch=(-0.2, 0.4), stretch_xy=0.2)
+    aug = Augmenter(cfg)
+    for seed in range(6):
+        out = aug(_sample(40, 60), np.random.default_rng(seed))
+        assert out.left.shape == (32, 48, 3) and out.disparity is not None and out.disparity.shape == (32, 48)
+
+
+def test_opt_in_augmentations_draw_nothing_when_off() -> None:
+    """The defaults give the stream the reference augmentations gave before the RAFT-style ones
+    existed: same draws, same output."""
+    cfg = AugmentConfig(crop=(32, 48), occlusion_row_half=(3, 8), occlusion_col_half=(3, 8))
+    s = _sample()
+    got = Augmenter(cfg)(s, np.random.default_rng(7))
+    rng = np.random.default_rng(7)
+    left, right = chromatic_jitter(s.left, rng), chromatic_jitter(s.right, rng)
+    ref = random_crop(StereoSample(left, right, s.disparity, s.name), 32, 48, rng)
+    if rng.uniform() < cfg.occlusion_prob:
+        ref = StereoSample(ref.left, right_occlusion(ref.right, rng, (3, 8), (3, 8)), ref.disparity, ref.name)
+    assert np.array_equal(got.left, ref.left) and np.array_equal(got.right, ref.right)
+    assert np.array_equal(got.disparity, ref.disparity)
+
+
+def test_several_occlusion_patches() -> None:
+    s = _sample(80, 120)
+    cfg = AugmentConfig(chromatic=False, crop=None, occlusion_prob=1.0, occlusion_max_count=3,
+                        occlusion_row_half=(4, 6), occlusion_col_half=(4, 6))  # fmt: skip
+    counts = set()
+    for seed in range(12):
+        out = Augmenter(cfg)(s, np.random.default_rng(seed))
+        changed = (out.right != s.right).any(axis=2)
+        from scipy import ndimage
+
+        counts.add(ndimage.label(changed)[1])
+        assert np.array_equal(out.left, s.left)
+    assert max(counts) >= 2 and min(counts) >= 1
