@@ -46,7 +46,7 @@ test: .venv/.installed  ## the whole test suite, as CI runs it
 lint: .venv/.installed  ## ruff, the lock files, the committed gRPC stubs against proto/, the import contracts, the picture
 	$(PY) -m ruff check model service cfnet_geometry tests bench deploy tools requirements
 	$(PY) requirements/check_lock.py check
-	$(PY) -m service.proto_gen --check
+	$(PY) -m service.wire.proto_gen --check
 	$(dir $(PY))lint-imports
 	$(PY) tools/import_graph.py --check
 
@@ -54,7 +54,7 @@ typecheck: .venv/.installed
 	$(PY) -m mypy model service cfnet_geometry
 
 proto: .venv/.installed  ## regenerate the committed gRPC stubs (service/wire/pb/) from proto/; commit them
-	$(PY) -m service.proto_gen
+	$(PY) -m service.wire.proto_gen
 
 architecture: .venv/.installed  ## redraw docs/ARCHITECTURE.md's import graph from the code
 	$(PY) tools/import_graph.py

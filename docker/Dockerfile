@@ -71,9 +71,9 @@ RUN --mount=type=bind,source=docker/site,target=/site \
 # service's own generator (standard library and grpcio-tools, in the lock for this step only),
 # so an image never carries stubs its proto/ does not give; grpcio-tools then leaves the venv.
 COPY proto/ proto/
-COPY service/__init__.py service/proto_gen.py service/
+COPY service/__init__.py service/
 COPY service/wire/ service/wire/
-RUN python -m service.proto_gen --check \
+RUN python -m service.wire.proto_gen --check \
     && pip uninstall -y grpcio-tools
 COPY cfnet_geometry/ cfnet_geometry/
 COPY model/ model/

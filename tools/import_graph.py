@@ -29,7 +29,7 @@ END = "<!-- import-graph:end -->"
 PACKAGES = ("service", "model", "cfnet_geometry")
 #: The robot's room (client side) and what stands apart from the server's layers.
 ROBOT = ("service.client", "service.ros2")
-WIRE = ("service.wire", "service.pb", "service.proto_gen")
+WIRE = ("service.wire",)
 #: The server's shared pieces (the bottom layer of its contract), drawn as one node.
 SHARED = frozenset(
     f"service.{m}" for m in ("batching", "uploads", "options", "metrics", "gpu_metrics", "settings", "errors", "logs")

@@ -127,7 +127,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Command line: regenerate, or ``--check`` the committed stubs against ``proto/``."""
     parser = argparse.ArgumentParser(prog="python -m service.wire.proto_gen", description=__doc__.split("\n")[0])
     parser.add_argument("--check", action="store_true", help="exit 1 unless the committed stubs match proto/")
-    parser.add_argument("--force", action="store_true", help="regenerate (the default; kept for older scripts)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     try:

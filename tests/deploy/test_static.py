@@ -388,7 +388,7 @@ def test_dockerfile_shape() -> None:
         and "HEALTHCHECK" in text
         and "/readyz" in (REPO / "docker" / "healthcheck.py").read_text()
     )
-    assert "python -m service.proto_gen" in text and "CFNET_CHECKPOINT=/weights/" in text
+    assert "python -m service.wire.proto_gen" in text and "CFNET_CHECKPOINT=/weights/" in text
     # the runtime stage carries no compiler toolchain or grpcio-tools
     runtime = text.split("AS runtime", 1)[1]
     assert "grpcio-tools" not in runtime and "pip install" not in runtime

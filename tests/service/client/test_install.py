@@ -30,7 +30,7 @@ SERVER_ONLY = ("torch", "fastapi", "uvicorn", "starlette", "pydantic", "promethe
 #: The only files of ours a robot gets: the package's __init__ and the robot's room and the wire
 #: (the import contracts of pyproject.toml: the client imports only itself and the wire).
 ROBOT_FILES = ("service/__init__.py", "service/__pycache__/__init__.", "service/py.typed", "service/client/",
-               "service/wire/", "service/pb/", "service/ros2/", "../../../bin/cfnet-ros2")  # fmt: skip
+               "service/wire/", "service/ros2/", "../../../bin/cfnet-ros2")  # fmt: skip
 
 
 def _export(dest: Path) -> Path:
@@ -130,7 +130,7 @@ def test_client_install_has_no_server_and_reaches_the_server(
     # run from outside the checkout: the installed package, its stubs from the wheel, nothing heavy
     probe = (
         "import importlib.util, sys, service, service.client, service.client.cli, service.client.bag\n"
-        "from service.pb.cfnet.v1 import stereo_depth_pb2\n"
+        "from service.wire.pb.cfnet.v1 import stereo_depth_pb2\n"
         "from service.wire.stubs import pb\n"
         "print(service.__file__)\n"
         "print([m for m in ('torch', 'fastapi', 'uvicorn', 'grpc_tools') if importlib.util.find_spec(m)])\n"

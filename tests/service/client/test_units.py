@@ -176,7 +176,7 @@ def test_the_client_package_imports_nothing_of_the_server() -> None:
         # (grpc_tools, grpc_health, grpc_reflection: grpc's __init__ imports them itself where installed)
         "heavy = {'torch', 'fastapi', 'starlette', 'uvicorn', 'pydantic', 'pydantic_settings', 'prometheus_client', "
         "'model', 'cfnet_geometry'}\n"
-        "room = ('service.client', 'service.wire', 'service.pb')\n"
+        "room = ('service.client', 'service.wire')\n"
         "ours = [m for m in sys.modules if m.split('.')[0] == 'service' and m != 'service']\n"
         "print(sorted(m for m in sys.modules if m.split('.')[0] in heavy)"
         " + sorted(m for m in ours if not m.startswith(room)))\n"

@@ -23,9 +23,6 @@ def test_generated_stubs_are_current_and_import(tmp_path: Path) -> None:
     assert proto_gen.main(["--check"]) == 0
     grpc_module = importlib.import_module("service.wire.pb.cfnet.v1.stereo_depth_pb2_grpc")
     assert hasattr(grpc_module, "StereoDepthServiceStub")
-    # the path docs/grpc_api.md named before the wire package: the same module objects
-    legacy = importlib.import_module("service.pb.cfnet.v1.stereo_depth_pb2_grpc")
-    assert legacy is grpc_module and importlib.import_module("service.pb.cfnet.v1.stereo_depth_pb2") is pb
     assert SERVICE_NAME == "cfnet.v1.StereoDepthService"
     assert set(pb.DESCRIPTOR.services_by_name[SERVICE_NAME.split(".")[-1]].methods_by_name) == {
         "Predict",
