@@ -9,6 +9,6 @@
   checks of a frame's images.
 """
 
-from service.grpc.server import GrpcFrontEnd, create_grpc_server, server_options
+from service.grpc.server import GrpcFrontEnd, server_options
 
-__all__ = ["GrpcFrontEnd", "create_grpc_server", "server_options"]
+__all__ = ["GrpcFrontEnd", "server_options"]

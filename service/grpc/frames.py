@@ -107,14 +107,9 @@ class FrameRunner:
                 extra={**fields, "status": status, "total_s": round(elapsed, 4)},
             )
 
-    async def answer(
-        self, call: Call, frame: Any, frame_id: str, index: int, received_at: float, error: ServiceError | None = None
-    ) -> Any:
-        """The result of a stream's frame, its error (or ``error``) turned into an error result."""
+    async def answer(self, call: Call, frame: Any, frame_id: str, index: int, received_at: float) -> Any:
+        """The result of a stream's frame, its :class:`ServiceError` turned into an error result."""
         try:
-            if error is not None:
-                raise error
-            assert frame is not None
             return await self.run(call, frame, index, received_at)
         except ServiceError as exc:
             return error_result(frame_id, index, exc)

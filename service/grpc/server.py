@@ -76,7 +76,8 @@ def server_options(settings: Settings) -> list[tuple[str, int]]:
 class GrpcFrontEnd:
     """The ``grpc.aio`` server with the StereoDepthService, health and reflection.
 
-    Build it with :func:`create_grpc_server` inside the running event loop.
+    Build it inside the running event loop, then :meth:`bind` (``settings.grpc_port`` 0: a free
+    port) and ``await`` :meth:`start`.
     """
 
     def __init__(self, engine: ListenableEngine, metrics: Metrics, settings: Settings) -> None:
@@ -119,6 +120,7 @@ class GrpcFrontEnd:
     # ------------------------------------------------------------------ lifecycle
 
     def bind(self) -> int:
+        """Listen on ``settings.host:grpc_port``; returns the port bound."""
         address = f"{self.settings.host}:{self.settings.grpc_port}"
         try:
             port = self._server.add_insecure_port(address)
@@ -269,15 +271,3 @@ class GrpcFrontEnd:
         else:
             status = CODE_NAMES.get(int(result.error.code), "UNKNOWN")
         self.metrics.stream_frames.labels(TRANSPORT, call.method, status).inc()
-
-
-async def create_grpc_server(
-    engine: ListenableEngine, metrics: Metrics, settings: Settings
-) -> tuple[GrpcFrontEnd, int]:
-    """The gRPC front-end bound to ``settings.host:grpc_port`` (0: a free port) and its port.
-
-    Call it inside the running event loop; then ``await front.start()``.
-    """
-    front = GrpcFrontEnd(engine, metrics, settings)
-    port = front.bind()
-    return front, port

@@ -330,11 +330,6 @@ class WorkerHandle:
         for slot in self._slots:
             slot.close()
 
-    def kill(self) -> None:
-        """Kill the worker process now (tests and hard shutdown)."""
-        if self.process is not None and self.process.is_alive():
-            self.process.kill()
-
     # ------------------------------------------------------------------ batches
 
     def reserve(self, batch_id: int, pairs: int) -> Reservation:

@@ -15,7 +15,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
 from service.errors import ALL_ERRORS, OverloadedError, ServiceError
-from service.grpc import GrpcFrontEnd, create_grpc_server
+from service.grpc import GrpcFrontEnd
 from service.grpc.images import decode_frame_images
 from service.metrics import Metrics
 from service.settings import Settings
@@ -115,7 +115,8 @@ Front = tuple[GrpcFrontEnd, FakeEngine, Metrics, grpc.aio.Channel]
 async def front() -> AsyncIterator[Front]:
     settings = Settings(allow_random_weights=True, host="127.0.0.1", grpc_port=0, grpc_max_message_bytes=1 << 20)
     engine, metrics = FakeEngine(pair_result, settings), Metrics()
-    server, port = await create_grpc_server(engine, metrics, settings)
+    server = GrpcFrontEnd(engine, metrics, settings)
+    port = server.bind()
     assert port > 0 and server.port == port
     await server.start()
     channel = grpc.aio.insecure_channel(f"127.0.0.1:{port}")
