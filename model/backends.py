@@ -76,12 +76,6 @@ class RuntimeConfig:
             raise ValueError(f"num_threads must be >= 1, got {self.num_threads}")
 
 
-#: float32 maps at the input's size ((H, W) per pair): :class:`model.maps.StereoMaps` of arrays, as
-#: model.predictor.Prediction. The 1/4- and 1/8-stage fields are NaN when the model file was
-#: exported without them.
-Maps = StereoMaps
-
-
 @dataclass(frozen=True)
 class ModelInfo:
     """What the model file's ``cfnet.*`` metadata says (model/export/onnx_export.py writes it)."""
@@ -320,8 +314,9 @@ class ExportedPredictor:
         shape = maps["disparity"].shape
         return [maps[n] if n in maps else np.full(shape, np.nan, np.float32) for n in _MAP_NAMES]
 
-    def predict(self, left: np.ndarray, right: np.ndarray) -> Maps:
-        """One pair (H×W×3 / H×W uint8) or a batch (B×H×W×3 / B×H×W) → :class:`Maps` ((H, W) or (B, H, W))."""
+    def predict(self, left: np.ndarray, right: np.ndarray) -> StereoMaps[np.ndarray]:
+        """One pair (H×W×3 / H×W uint8) or a batch (B×H×W×3 / B×H×W) → :class:`~model.maps.StereoMaps`
+        ((H, W) or (B, H, W); the 1/4- and 1/8-stage maps NaN when the model file has none)."""
         single = isinstance(left, np.ndarray) and (left.ndim == 2 or (left.ndim == 3 and left.shape[-1] == 3))
         lb, rb = as_batch(left, "left", self.info.min_side), as_batch(right, "right", self.info.min_side)
         if lb.shape[:3] != rb.shape[:3]:
@@ -331,9 +326,9 @@ class ExportedPredictor:
         arrays = [np.ascontiguousarray(crop_top_right(m, pad)) for m in self._forward(lt, rt)]
         if single:
             arrays = [a[0] for a in arrays]
-        return Maps(*arrays)
+        return StereoMaps(*arrays)
 
-    def predict_batch(self, lefts: Sequence[np.ndarray], rights: Sequence[np.ndarray]) -> list[Maps]:
+    def predict_batch(self, lefts: Sequence[np.ndarray], rights: Sequence[np.ndarray]) -> list[StereoMaps[np.ndarray]]:
         """Pairs of one padded shape as one batch, each padded alone and cropped back (like Predictor's)."""
         if len(lefts) != len(rights) or not lefts:
             raise BackendInputError(f"need as many left as right images (>0), got {len(lefts)} and {len(rights)}")
@@ -354,7 +349,9 @@ class ExportedPredictor:
             lt.append(la)
             rt.append(ra)
         maps = self._forward(np.concatenate(lt), np.concatenate(rt))
-        return [Maps(*[np.ascontiguousarray(crop_top_right(m[i], pad)) for m in maps]) for i, pad in enumerate(pads)]
+        return [
+            StereoMaps(*[np.ascontiguousarray(crop_top_right(m[i], pad)) for m in maps]) for i, pad in enumerate(pads)
+        ]
 
 
 def build_runtime_predictor(

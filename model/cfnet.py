@@ -2,7 +2,7 @@
 
 Two forward contracts:
   * :meth:`CFNet.infer` (eval): final, 1/4-stage and 1/8-stage disparities *and* their
-    uncertainties, as a typed :class:`CFNetOutput`;
+    uncertainties, as a typed :class:`model.maps.StereoMaps` of tensors;
   * :meth:`CFNet.forward_train` (train): the nine outputs the reference loss supervises;
     :meth:`CFNet.forward_train_with_distributions` returns the same nine plus the two cascade
     stages' distributions over their hypothesis planes (:class:`TrainOutput`), for losses that
@@ -28,12 +28,6 @@ from model.config import CFNetConfig
 from model.feature import FeatureExtraction
 from model.layers import Hourglass3d, HourglassUp, Mish, conv3d_pair, output_head
 from model.maps import StereoMaps
-
-#: Eval outputs, each B×H×W float32 at the input resolution, in full-resolution pixels:
-#: :class:`model.maps.StereoMaps` of tensors (``uncertainty*`` is the standard deviation of the
-#: stage's disparity distribution, sqrt(Σ p·(d − d̂)²), scaled and resized exactly like the
-#: stage's disparity). The name stays for the training API.
-CFNetOutput = StereoMaps
 
 
 @dataclass(frozen=True)
@@ -299,8 +293,11 @@ class CFNet(nn.Module):
 
     # ------------------------------------------------------------------ contracts
 
-    def infer(self, left: torch.Tensor, right: torch.Tensor) -> CFNetOutput:
-        """Eval forward. left, right: B×3×H×W normalised → :class:`CFNetOutput` (B×H×W maps, px).
+    def infer(self, left: torch.Tensor, right: torch.Tensor) -> StereoMaps[torch.Tensor]:
+        """Eval forward. left, right: B×3×H×W normalised → six B×H×W float32 maps at the input
+        resolution, in full-resolution px (:class:`~model.maps.StereoMaps`; ``uncertainty*`` is the
+        standard deviation of the stage's disparity distribution, sqrt(Σ p·(d − d̂)²), scaled and
+        resized exactly like the stage's disparity).
 
         Runs only what the eval outputs need (the training-only heads are skipped, as in the
         reference's eval branch). Call under ``torch.inference_mode()`` with the module in eval mode.
@@ -308,7 +305,7 @@ class CFNet(nn.Module):
         H, W = left.shape[2], left.shape[3]  # symbolic under torch.export
         _, _, d4, s4, st3, st2 = self._stages(left, right)
         full = (H, W)
-        return CFNetOutput(
+        return StereoMaps(
             disparity=_to_full(st2.disparity, 2, full),
             uncertainty=_to_full(st2.std, 2, full),
             disparity_s3=_to_full(st3.disparity, 4, full),

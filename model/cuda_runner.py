@@ -59,7 +59,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from model.cfnet import CFNet, CFNetOutput
+from model.cfnet import CFNet
+from model.maps import StereoMaps
 from model.preprocess import Padding, crop_top_right, padded_size, to_normalized_tensor
 
 logger = logging.getLogger(__name__)
@@ -72,13 +73,13 @@ MAX_GRAPHS = 16
 #: Eager passes on the compute stream before a capture: the first initialises cuDNN/cuBLAS handles
 #: and workspaces, the second runs with everything cached, as the capture will.
 WARMUP_PASSES = 2
-#: Output maps per pair, in CFNetOutput's field order.
+#: Output maps per pair, in StereoMaps' field order.
 N_MAPS = 6
 
 Key = tuple[int, int, int]  # (batch, padded height, padded width)
 
 
-def _fields(o: CFNetOutput) -> tuple[torch.Tensor, ...]:
+def _fields(o: StereoMaps[torch.Tensor]) -> tuple[torch.Tensor, ...]:
     return (o.disparity, o.uncertainty, o.disparity_s3, o.uncertainty_s3, o.disparity_s4, o.uncertainty_s4)
 
 

@@ -5,8 +5,6 @@
 :class:`model.backends.ExportedPredictor`: (H, W) per pair, (B, H, W) for a batch). Every map is
 float32 at the input resolution, in full-resolution pixels; ``uncertainty*`` is the standard
 deviation of the stage's disparity distribution, scaled and resized like the stage's disparity.
-The older names stay as aliases of this one class: ``model.cfnet.CFNetOutput``,
-``model.predictor.Prediction`` and ``model.backends.Maps``.
 """
 
 from __future__ import annotations

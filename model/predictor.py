@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from model.backends import as_batch
-from model.cfnet import CFNet, CFNetOutput
+from model.cfnet import CFNet
 from model.checkpoint import load_checkpoint, load_into
 from model.config import Activation, CFNetConfig
 from model.cuda_runner import BatchRunner
@@ -47,7 +47,6 @@ __all__ = [
     "MIN_SIDE",
     "InputError",
     "PendingPredictions",
-    "Prediction",
     "Predictor",
     "PredictorConfig",
     "resolve_precision",
@@ -91,11 +90,6 @@ class PredictorConfig:
             raise ValueError("no checkpoint given: pass one, or allow_random_weights=True for tests and benchmarks")
         if self.num_threads is not None and self.num_threads < 1:
             raise ValueError(f"num_threads must be >= 1, got {self.num_threads}")
-
-
-#: float32 maps at the input's size: (H, W) for one pair, (B, H, W) for a batch, px
-#: (:class:`model.maps.StereoMaps` of arrays; ``prediction[i]`` is the i-th pair of a batch).
-Prediction = StereoMaps
 
 
 def _as_batch(x: np.ndarray, name: str) -> np.ndarray:
@@ -194,14 +188,14 @@ class Predictor:
                 out = self.model.infer(left.to(self.device), right.to(self.device))
             return [t.float().cpu() for t in _fields(out)]
 
-    def run_tensors(self, left: torch.Tensor, right: torch.Tensor) -> CFNetOutput:
-        """Normalised B×3×H×W tensors of any size → CFNetOutput cropped back to H×W (float32, CPU)."""
+    def run_tensors(self, left: torch.Tensor, right: torch.Tensor) -> StereoMaps[torch.Tensor]:
+        """Normalised B×3×H×W tensors of any size → the six maps cropped back to H×W (float32, CPU)."""
         lp, pad = pad_top_right(left)
         rp, _ = pad_top_right(right)
-        return CFNetOutput(*(crop_top_right(t, pad) for t in self._forward(lp, rp)))
+        return StereoMaps(*(crop_top_right(t, pad) for t in self._forward(lp, rp)))
 
-    def predict(self, left: np.ndarray, right: np.ndarray) -> Prediction:
-        """One pair (H×W×3 / H×W uint8) or a batch (B×H×W×3 / B×H×W) → :class:`Prediction`.
+    def predict(self, left: np.ndarray, right: np.ndarray) -> StereoMaps[np.ndarray]:
+        """One pair (H×W×3 / H×W uint8) or a batch (B×H×W×3 / B×H×W) → :class:`StereoMaps[np.ndarray]`.
 
         Raises InputError for wrong dtype, shape, unequal sizes or a side under 64 px.
         """
@@ -213,10 +207,10 @@ class Predictor:
         arrays = [t.numpy().astype(np.float32, copy=False) for t in _fields(out)]
         if single:
             arrays = [a[0] for a in arrays]
-        return Prediction(*arrays)
+        return StereoMaps(*arrays)
 
-    def predict_batch(self, lefts: Sequence[np.ndarray], rights: Sequence[np.ndarray]) -> list[Prediction]:
-        """Pairs of one padded shape run as one batch → one :class:`Prediction` per pair ((H, W) maps).
+    def predict_batch(self, lefts: Sequence[np.ndarray], rights: Sequence[np.ndarray]) -> list[StereoMaps[np.ndarray]]:
+        """Pairs of one padded shape run as one batch → one :class:`StereoMaps[np.ndarray]` per pair ((H, W) maps).
 
         Pairs may differ in size as long as :meth:`padded_shape` agrees: each is padded on its own
         (top and right, exactly as when it runs alone) and cropped back with its own padding.
@@ -225,7 +219,7 @@ class Predictor:
         """
         pairs = self._batch_arrays(lefts, rights)
         if self.runner is not None:
-            return self.runner.submit(pairs, Prediction).result()
+            return self.runner.submit(pairs, StereoMaps).result()
         return self._predict_pairs(pairs)
 
     def submit(self, lefts: Sequence[np.ndarray], rights: Sequence[np.ndarray]) -> PendingPredictions:
@@ -239,7 +233,7 @@ class Predictor:
         """
         pairs = self._batch_arrays(lefts, rights)
         if self.runner is not None:
-            pending: PendingPredictions = self.runner.submit(pairs, Prediction)
+            pending: PendingPredictions = self.runner.submit(pairs, StereoMaps)
             return pending
         t0 = time.perf_counter()
         return _DonePredictions(self._predict_pairs(pairs), time.perf_counter() - t0)
@@ -293,7 +287,7 @@ class Predictor:
             raise InputError(f"a batch needs one padded shape, got {sorted(padded)}")
         return list(zip(lb, rb, strict=True))
 
-    def _predict_pairs(self, pairs: Sequence[tuple[np.ndarray, np.ndarray]]) -> list[Prediction]:
+    def _predict_pairs(self, pairs: Sequence[tuple[np.ndarray, np.ndarray]]) -> list[StereoMaps[np.ndarray]]:
         """The plain path of a validated batch: normalise and pad on the CPU, one forward, crop."""
         # Gray and RGB may mix: normalise each to 3 channels, pad each alone, then stack.
         pads, lt, rt = [], [], []
@@ -305,7 +299,7 @@ class Predictor:
             rt.append(ra)
         maps = self._forward(torch.cat(lt), torch.cat(rt))
         return [
-            Prediction(*[crop_top_right(m[i], pad).numpy().astype(np.float32, copy=False) for m in maps])
+            StereoMaps(*[crop_top_right(m[i], pad).numpy().astype(np.float32, copy=False) for m in maps])
             for i, pad in enumerate(pads)
         ]
 
@@ -321,23 +315,23 @@ class PendingPredictions(Protocol):
         """True when :meth:`result` would not wait."""
         ...
 
-    def result(self) -> list[Prediction]:
-        """Wait for the batch (once): one :class:`Prediction` per pair, (H, W) maps."""
+    def result(self) -> list[StereoMaps[np.ndarray]]:
+        """Wait for the batch (once): one :class:`StereoMaps[np.ndarray]` per pair, (H, W) maps."""
         ...
 
 
 class _DonePredictions:
     """A CPU batch: run at submission, its results ready."""
 
-    def __init__(self, predictions: list[Prediction], seconds: float) -> None:
-        self._predictions: list[Prediction] | None = predictions
+    def __init__(self, predictions: list[StereoMaps[np.ndarray]], seconds: float) -> None:
+        self._predictions: list[StereoMaps[np.ndarray]] | None = predictions
         self.prep_s = 0.0
         self.forward_s: float | None = seconds
 
     def ready(self) -> bool:
         return True
 
-    def result(self) -> list[Prediction]:
+    def result(self) -> list[StereoMaps[np.ndarray]]:
         if self._predictions is None:
             raise RuntimeError("the result of this batch was already taken")
         out, self._predictions = self._predictions, None
@@ -357,5 +351,5 @@ def _ieee_fp32_on_cuda() -> None:
     torch.backends.cuda.matmul.allow_tf32 = False
 
 
-def _fields(o: CFNetOutput) -> Iterator[torch.Tensor]:
+def _fields(o: StereoMaps[torch.Tensor]) -> Iterator[torch.Tensor]:
     yield from (o.disparity, o.uncertainty, o.disparity_s3, o.uncertainty_s3, o.disparity_s4, o.uncertainty_s4)

@@ -17,7 +17,8 @@ import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
 from model.cuda_runner import BatchRunner, normalization_table
-from model.predictor import InputError, Prediction, Predictor, PredictorConfig
+from model.maps import StereoMaps
+from model.predictor import InputError, Predictor, PredictorConfig
 from model.preprocess import to_normalized_tensor
 
 CFG = PredictorConfig(max_disparity=64, allow_random_weights=True, seed=0)
@@ -33,7 +34,7 @@ def _img(shape: tuple[int, ...], seed: int) -> np.ndarray:
     return np.random.default_rng(seed).integers(0, 256, shape, dtype=np.uint8)
 
 
-def _same(a: Prediction, b: Prediction) -> bool:
+def _same(a: StereoMaps, b: StereoMaps) -> bool:
     return all(np.array_equal(getattr(a, m), getattr(b, m)) for m in MAPS)
 
 
@@ -55,7 +56,7 @@ def test_runner_gives_the_plain_paths_bits_for_mixed_sizes_gray_and_sub_batches(
     rights = [_img((70, 130, 3), 5), _img((90, 150), 6), _img((2, 96, 160, 3), 7)]
     plain = predictor.predict_batch(lefts, rights)
     runner = BatchRunner(predictor.model, "cpu")
-    got = runner.submit(predictor._batch_arrays(lefts, rights), Prediction).result()
+    got = runner.submit(predictor._batch_arrays(lefts, rights), StereoMaps).result()
     assert [g.disparity.shape for g in got] == [(70, 130), (90, 150), (96, 160), (96, 160)]
     assert len(got) == len(plain) == 4 and all(_same(a, b) for a, b in zip(got, plain, strict=True))
     assert runner.keys() == [(4, 96, 160)]
@@ -65,20 +66,20 @@ def test_buffers_are_kept_per_padded_shape_and_batch_size(predictor: Predictor) 
     runner = BatchRunner(predictor.model, "cpu")
     big = ([_img((96, 160, 3), 8)], [_img((96, 160, 3), 9)])
     small = ([_img((70, 130, 3), 10)], [_img((70, 130, 3), 11)])
-    first = runner.submit(predictor._batch_arrays(*big), Prediction)
+    first = runner.submit(predictor._batch_arrays(*big), StereoMaps)
     buffer = runner._slots[(1, 96, 160)][0].host_u8.data_ptr()
     first.result()
     # same key: the same staging slot, whose padding area still holds the big image's bytes; the
     # padding must come out as zeros all the same (the plain path pads with zeros)
-    again = runner.submit(predictor._batch_arrays(*small), Prediction).result()[0]
+    again = runner.submit(predictor._batch_arrays(*small), StereoMaps).result()[0]
     assert runner._slots[(1, 96, 160)][0].host_u8.data_ptr() == buffer and runner.slots((1, 96, 160)) == 1
     assert _same(again, predictor.predict_batch(*small)[0])
     # two batches of one key in flight hold two slots; a new batch size is a new key
-    a = runner.submit(predictor._batch_arrays(*big), Prediction)
-    b = runner.submit(predictor._batch_arrays(*small), Prediction)
+    a = runner.submit(predictor._batch_arrays(*big), StereoMaps)
+    b = runner.submit(predictor._batch_arrays(*small), StereoMaps)
     assert runner.slots((1, 96, 160)) == 2 and a.ready() and b.ready()
     assert _same(b.result()[0], again) and a.result()[0].disparity.shape == (96, 160)
-    runner.submit(predictor._batch_arrays(big[0] * 2, big[1] * 2), Prediction).result()
+    runner.submit(predictor._batch_arrays(big[0] * 2, big[1] * 2), StereoMaps).result()
     assert runner.keys() == [(1, 96, 160), (2, 96, 160)] and runner.stats.slots_allocated == 3
     assert runner.stats.batches == 5 and runner.stats.eager_batches == 5 and runner.stats.graph_replays == 0
     with pytest.raises(RuntimeError, match="already taken"):
@@ -89,7 +90,7 @@ def test_runner_refuses_two_padded_shapes(predictor: Predictor) -> None:
     runner = BatchRunner(predictor.model, "cpu")
     pairs = [(_img((1, 64, 64, 3), 0), _img((1, 64, 64, 3), 1)), (_img((1, 96, 64, 3), 0), _img((1, 96, 64, 3), 1))]
     with pytest.raises(ValueError, match="one padded shape"):
-        runner.submit(pairs, Prediction)
+        runner.submit(pairs, StereoMaps)
     assert runner.stats.batches == 0
 
 
@@ -262,8 +263,8 @@ def test_cuda_branches_give_the_plain_bits_in_stream_order(
     runner = fake_cuda(graphs)
     batch = _batch(70, 130, 20)
     want = predictor.predict_batch([batch[0][0][0]], [batch[0][1][0]])[0]
-    first = runner.submit(batch, Prediction)
-    second = runner.submit(batch, Prediction)  # in flight together: a second slot
+    first = runner.submit(batch, StereoMaps)
+    second = runner.submit(batch, StereoMaps)  # in flight together: a second slot
     assert runner.slots((1, 96, 160)) == 2 and first.ready() and second.ready()
     assert _same(first.result()[0], want) and _same(second.result()[0], want)
     assert first.forward_s == pytest.approx(0.002)  # from the compute stream's events
@@ -289,7 +290,7 @@ def test_a_failed_capture_runs_the_key_eagerly_and_says_why(
     monkeypatch.setattr(cuda_runner.BatchRunner, "_capture", broken)
     batch = _batch(64, 64, 22)
     with caplog.at_level(logging.WARNING):
-        got = [runner.submit(batch, Prediction).result()[0] for _ in range(2)]
+        got = [runner.submit(batch, StereoMaps).result()[0] for _ in range(2)]
     want = predictor.predict_batch([batch[0][0][0]], [batch[0][1][0]])[0]
     assert all(_same(g, want) for g in got)
     reason = "RuntimeError: operation not permitted when stream is capturing"  # the first line only
@@ -301,7 +302,7 @@ def test_a_failed_capture_runs_the_key_eagerly_and_says_why(
 def test_graphs_beyond_the_limit_drop_the_least_recently_used(fake_cuda: Callable[..., BatchRunner]) -> None:
     runner = fake_cuda(True, max_graphs=2)
     for h, w, seed in ((64, 64, 30), (64, 96, 31), (64, 64, 32), (96, 64, 33)):
-        runner.submit(_batch(h, w, seed), Prediction).result()
+        runner.submit(_batch(h, w, seed), StereoMaps).result()
     # 64×64 was used again after 64×96, so 64×96 went when 96×64 came
     assert runner.graph_keys() == [(1, 64, 64), (1, 96, 64)] and runner.stats.captures == 3
     assert runner.stats.graph_replays == 4

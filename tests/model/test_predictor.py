@@ -14,7 +14,8 @@ import torch
 from model.cfnet import CFNet
 from model.checkpoint import save_checkpoint
 from model.config import CFNetConfig
-from model.predictor import InputError, Prediction, Predictor, PredictorConfig
+from model.maps import StereoMaps
+from model.predictor import InputError, Predictor, PredictorConfig
 from model.preprocess import pad_top_right, to_normalized_tensor
 
 CFG = PredictorConfig(max_disparity=64, allow_random_weights=True, seed=0)
@@ -135,7 +136,7 @@ def _gpu(precision: str = "fp32", **kw: Any) -> Predictor:
     return Predictor(dataclasses.replace(cfg, precision=precision))  # type: ignore[arg-type]
 
 
-def _bits_equal(a: Prediction, b: Prediction) -> bool:
+def _bits_equal(a: StereoMaps, b: StereoMaps) -> bool:
     return all(np.array_equal(getattr(a, m), getattr(b, m)) for m in MAPS)
 
 

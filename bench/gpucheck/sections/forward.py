@@ -52,7 +52,7 @@ def section_forward(cfg: dict[str, Any], part: Part) -> None:
     import numpy as np
 
     from model.cuda_runner import BatchRunner
-    from model.predictor import Prediction
+    from model.maps import StereoMaps
 
     cuda = cfg["device"].startswith("cuda")
     pairs = {s: [tuple(x[None] for x in textured_pair(*hw(s), seed=1))] for s in cfg["sizes"]}  # 1×H×W×3 each
@@ -78,12 +78,12 @@ def section_forward(cfg: dict[str, Any], part: Part) -> None:
                 try:
                     runner = BatchRunner(predictor.model, predictor.device, autocast, graphs=mode == "graph")
                     t0 = time.perf_counter()
-                    runner.submit(pairs[size], Prediction).result()  # warm-up (and the capture)
+                    runner.submit(pairs[size], StereoMaps).result()  # warm-up (and the capture)
                     row["first_batch_s"] = time.perf_counter() - t0
                     row["capture_s"] = runner.stats.capture_s if mode == "graph" else None
                     row["capture_failures"] = {str(k): v for k, v in runner.stats.capture_failures.items()}
                     reset_peak_memory(cuda)
-                    forward, wall, out = _measure(runner, pairs[size], cfg["runs"], Prediction)
+                    forward, wall, out = _measure(runner, pairs[size], cfg["runs"], StereoMaps)
                     row.update(forward=forward, predict_batch=wall, peak_gib=peak_gib(cuda), status="ok")
                     if mode == "eager":
                         eager_out = out
@@ -119,8 +119,8 @@ def section_accuracy(cfg: dict[str, Any], part: Part) -> None:
 
     from model.cuda_runner import BatchRunner
     from model.data.datasets import MotorcycleDataset
+    from model.maps import StereoMaps
     from model.metrics import error_counts
-    from model.predictor import Prediction
 
     cuda = cfg["device"].startswith("cuda")
     checkpoint = REPO / "weights" / "cfnet_synthetic.fp16.pt"
@@ -137,7 +137,7 @@ def section_accuracy(cfg: dict[str, Any], part: Part) -> None:
         try:
             predictor, autocast = make_variant({**cfg, "checkpoint": checkpoint}, name)
             runner = BatchRunner(predictor.model, predictor.device, autocast)
-            disparity = runner.submit(pair, Prediction).result()[0].disparity
+            disparity = runner.submit(pair, StereoMaps).result()[0].disparity
             m = error_counts(disparity, sample.disparity, valid).metrics()
             row.update(status="ok", precision=predictor.precision, max_disparity=predictor.max_disparity,
                        epe=m["epe"], bad3=m["bad3"])  # fmt: skip
@@ -159,7 +159,7 @@ def section_accuracy(cfg: dict[str, Any], part: Part) -> None:
 
 def section_throughput(cfg: dict[str, Any], part: Part) -> None:
     from model.cuda_runner import BatchRunner
-    from model.predictor import Prediction
+    from model.maps import StereoMaps
 
     cuda = cfg["device"].startswith("cuda")
     h, w = hw(cfg["tp_size"])
@@ -177,15 +177,15 @@ def section_throughput(cfg: dict[str, Any], part: Part) -> None:
                     autocast = predictor._autocast_dtype()
                     runner = BatchRunner(predictor.model, predictor.device, autocast, graphs=mode == "graph")
                     pairs = pool[:b]
-                    runner.submit(pairs, Prediction).result()  # warm-up / capture
+                    runner.submit(pairs, StereoMaps).result()  # warm-up / capture
                     reset_peak_memory(cuda)
-                    forward, wall, _ = _measure(runner, pairs, cfg["tp_runs"], Prediction)
+                    forward, wall, _ = _measure(runner, pairs, cfg["tp_runs"], StereoMaps)
                     # two in flight: submit batch k+1 before taking batch k's results (the worker's overlap)
                     n = cfg["tp_runs"]
                     t0 = time.perf_counter()
-                    pending = [runner.submit(pairs, Prediction)]
+                    pending = [runner.submit(pairs, StereoMaps)]
                     for _ in range(n - 1):
-                        pending.append(runner.submit(pairs, Prediction))
+                        pending.append(runner.submit(pairs, StereoMaps))
                         pending.pop(0).result()
                     pending.pop(0).result()
                     overlapped = time.perf_counter() - t0
