@@ -1,10 +1,9 @@
 """Run an exported CFNet (``python -m model.export onnx``) with ONNX Runtime or OpenVINO, without torch.
 
-:class:`ExportedPredictor` answers like :class:`model.predictor.Predictor` (``predict``,
-``predict_batch``, ``weights_id``, ``random_weights``, ``device``, ``max_disparity``,
-``activation``): uint8 image pairs in, float32 maps of the input's size out. It normalises, pads to
-the model's multiple (top and right) and crops back with numpy, the same arithmetic as
-model/preprocess.py (tests/model/test_export.py checks the bits), and reads everything it needs to
+:class:`ExportedPredictor` answers like :class:`model.predictor.Predictor`: both are
+:class:`model.pipeline.PairPipeline` (``predict``, ``predict_batch``, ``submit``, the input check,
+padding and cropping), and only the network runner differs: here an ONNX Runtime session or an
+OpenVINO compiled model, in chunks of the file's largest batch. It reads everything it needs to
 know about the network (weights id, max disparity, normalisation, output names, size limits) from
 the model file's metadata. This module imports neither torch nor the runtimes at import time: the
 worker of the ``onnxruntime`` and ``openvino`` backends never loads torch.
@@ -18,14 +17,13 @@ from __future__ import annotations
 import json
 import logging
 import os
-from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
 
-from cfnet_geometry import Padding, crop, padded_size
 from model.maps import StereoMaps
+from model.pipeline import InputError, InputSpec, PairPipeline
 
 logger = logging.getLogger(__name__)
 
@@ -40,8 +38,8 @@ class ModelFileError(ValueError):
     """A model file that is missing, unreadable, or not an export of model.export."""
 
 
-class BackendInputError(ValueError):
-    """Images the backend cannot take (dtype, shape, size); a ValueError like model.predictor.InputError."""
+class BackendInputError(InputError):
+    """Images the backend cannot take (dtype, shape, size, or beyond what the model file was exported for)."""
 
 
 @dataclass(frozen=True)
@@ -138,68 +136,16 @@ def read_model_metadata(path: str) -> dict[str, str]:
     return {p.key: p.value for p in model.metadata_props if p.key.startswith("cfnet.")}
 
 
-# ------------------------------------------------------------------------ numpy pre/post-processing
-
-
-def as_batch(x: object, name: str, min_side: int, error: type[ValueError] = BackendInputError) -> np.ndarray:
-    """Validate uint8 H×W, H×W×3, B×H×W or B×H×W×3 and return B×H×W×C (C = 1 or 3).
-
-    The one input check of both predictors (model.predictor passes its own ``InputError``);
-    raises ``error`` (default :class:`BackendInputError`).
-    """
-    if not isinstance(x, np.ndarray):
-        raise error(f"{name} must be a numpy array, got {type(x).__name__}")
-    if x.dtype != np.uint8:
-        raise error(f"{name} must be uint8, got {x.dtype}")
-    if x.ndim == 3 and x.shape[-1] == 4:
-        raise error(f"{name} has 4 channels (RGBA?), shape {x.shape}: send H×W×3 RGB or H×W gray")
-    if x.ndim == 2:
-        x = x[None, :, :, None]
-    elif x.ndim == 3:
-        x = x[None] if x.shape[-1] == 3 else x[..., None]
-    elif x.ndim != 4 or x.shape[-1] not in (1, 3):
-        raise error(f"{name} must be H×W, H×W×3, B×H×W or B×H×W×3, got shape {x.shape}")
-    h, w = x.shape[1], x.shape[2]
-    if h < min_side or w < min_side:
-        raise error(f"{name} is {h}×{w}; each side must be at least {min_side} px")
-    return x
-
-
-def normalize(images: np.ndarray, mean: Sequence[float], std: Sequence[float]) -> np.ndarray:
-    """B×H×W×C uint8 (C = 1 or 3) → B×3×H×W float32, (x/255 − mean)/std in float32.
-
-    The operations and their order are model.preprocess.to_normalized_tensor's, so the bits agree.
-    """
-    if images.shape[-1] == 1:
-        images = np.broadcast_to(images, (*images.shape[:-1], 3))
-    x = images.transpose(0, 3, 1, 2).astype(np.float32) / np.float32(255.0)
-    m = np.asarray(mean, dtype=np.float32).reshape(1, 3, 1, 1)
-    s = np.asarray(std, dtype=np.float32).reshape(1, 3, 1, 1)
-    return np.ascontiguousarray((x - m) / s)
-
-
-def pad_top_right(x: np.ndarray, multiple: int) -> tuple[np.ndarray, Padding]:
-    """Zero-pad B×C×H×W at the top and right to multiples of ``multiple`` → (padded, (top, right))
-    (numpy's twin of :func:`model.preprocess.pad_top_right`; the geometry is :mod:`cfnet_geometry`'s)."""
-    pad = Padding.of(int(x.shape[-2]), int(x.shape[-1]), multiple)
-    if pad.top or pad.right:
-        x = np.pad(x, ((0, 0), (0, 0), (pad.top, 0), (0, pad.right)))
-    return x, pad
-
-
-def crop_top_right(x: np.ndarray, pad: tuple[int, int]) -> np.ndarray:
-    """Undo :func:`pad_top_right` on a …×H×W array (``pad``: its ``(top, right)``)."""
-    return crop(x, Padding(*pad))
-
-
 # ------------------------------------------------------------------------ the predictor
 
 
-class ExportedPredictor:
+class ExportedPredictor(PairPipeline):
     """An exported CFNet on ONNX Runtime or OpenVINO with the Predictor's interface (see module doc).
 
     Thread-safety: call from one thread at a time.
     """
+
+    input_error = BackendInputError
 
     def __init__(self, config: RuntimeConfig) -> None:
         self.config = config
@@ -207,6 +153,7 @@ class ExportedPredictor:
         path = os.fspath(config.model_file)
         onnx_path = path[: -len(".xml")] + ".onnx" if path.endswith(".xml") else path
         self.info = ModelInfo.from_metadata(read_model_metadata(onnx_path), onnx_path)
+        self.input_spec = InputSpec(self.info.multiple, self.info.min_side, self.info.mean, self.info.std)
         self.weights_id = self.info.weights_id
         self.random_weights = self.info.random_weights
         self.max_disparity = self.info.max_disparity
@@ -282,17 +229,13 @@ class ExportedPredictor:
 
         return run
 
-    # -- the Predictor interface
+    # -- the network runner of the pipeline
 
     def run_padded(self, left: np.ndarray, right: np.ndarray) -> dict[str, np.ndarray]:
         """Normalised, padded float32 B×3×H×W (≤ max_batch) → the model file's outputs by name, B×H×W."""
         return dict(self._run(np.ascontiguousarray(left, np.float32), np.ascontiguousarray(right, np.float32)))
 
-    def padded_shape(self, h: int, w: int) -> tuple[int, int]:
-        """The network's input size for an h×w image."""
-        return padded_size(h, self.info.multiple), padded_size(w, self.info.multiple)
-
-    def _forward(self, left: np.ndarray, right: np.ndarray) -> list[np.ndarray]:
+    def run_network(self, left: np.ndarray, right: np.ndarray) -> StereoMaps[np.ndarray]:
         """Padded normalised B×3×H×W → the six B×H×W maps (NaN for absent stages), in chunks of max_batch."""
         h, w = left.shape[2], left.shape[3]
         fixed = self.info.fixed_size
@@ -312,46 +255,7 @@ class ExportedPredictor:
                 chunks[name].append(np.asarray(outs[name], dtype=np.float32))
         maps = {name: np.concatenate(parts) for name, parts in chunks.items()}
         shape = maps["disparity"].shape
-        return [maps[n] if n in maps else np.full(shape, np.nan, np.float32) for n in _MAP_NAMES]
-
-    def predict(self, left: np.ndarray, right: np.ndarray) -> StereoMaps[np.ndarray]:
-        """One pair (H×W×3 / H×W uint8) or a batch (B×H×W×3 / B×H×W) → :class:`~model.maps.StereoMaps`
-        ((H, W) or (B, H, W); the 1/4- and 1/8-stage maps NaN when the model file has none)."""
-        single = isinstance(left, np.ndarray) and (left.ndim == 2 or (left.ndim == 3 and left.shape[-1] == 3))
-        lb, rb = as_batch(left, "left", self.info.min_side), as_batch(right, "right", self.info.min_side)
-        if lb.shape[:3] != rb.shape[:3]:
-            raise BackendInputError(f"left {lb.shape[1:3]} and right {rb.shape[1:3]} differ in size or batch")
-        lt, pad = pad_top_right(normalize(lb, self.info.mean, self.info.std), self.info.multiple)
-        rt, _ = pad_top_right(normalize(rb, self.info.mean, self.info.std), self.info.multiple)
-        arrays = [np.ascontiguousarray(crop_top_right(m, pad)) for m in self._forward(lt, rt)]
-        if single:
-            arrays = [a[0] for a in arrays]
-        return StereoMaps(*arrays)
-
-    def predict_batch(self, lefts: Sequence[np.ndarray], rights: Sequence[np.ndarray]) -> list[StereoMaps[np.ndarray]]:
-        """Pairs of one padded shape as one batch, each padded alone and cropped back (like Predictor's)."""
-        if len(lefts) != len(rights) or not lefts:
-            raise BackendInputError(f"need as many left as right images (>0), got {len(lefts)} and {len(rights)}")
-        lb = [as_batch(x, "left", self.info.min_side) for x in lefts]
-        rb = [as_batch(x, "right", self.info.min_side) for x in rights]
-        for i, (a, b) in enumerate(zip(lb, rb, strict=True)):
-            if a.shape[:3] != b.shape[:3]:
-                raise BackendInputError(f"pair {i}: left {a.shape[1:3]} and right {b.shape[1:3]} differ in size")
-        padded = {self.padded_shape(int(x.shape[1]), int(x.shape[2])) for x in lb}
-        if len(padded) != 1:
-            raise BackendInputError(f"a batch needs one padded shape, got {sorted(padded)}")
-        pads: list[Padding] = []
-        lt, rt = [], []
-        for a, b in zip(lb, rb, strict=True):
-            la, pad = pad_top_right(normalize(a, self.info.mean, self.info.std), self.info.multiple)
-            ra, _ = pad_top_right(normalize(b, self.info.mean, self.info.std), self.info.multiple)
-            pads.extend([pad] * la.shape[0])
-            lt.append(la)
-            rt.append(ra)
-        maps = self._forward(np.concatenate(lt), np.concatenate(rt))
-        return [
-            StereoMaps(*[np.ascontiguousarray(crop_top_right(m[i], pad)) for m in maps]) for i, pad in enumerate(pads)
-        ]
+        return StereoMaps(*(maps[n] if n in maps else np.full(shape, np.nan, np.float32) for n in _MAP_NAMES))
 
 
 def build_runtime_predictor(

@@ -99,7 +99,7 @@ def test_cuda_graphs_are_refused_on_a_cpu_with_a_log_line(caplog: pytest.LogCapt
         p = Predictor(PredictorConfig(max_disparity=64, allow_random_weights=True, seed=0, cuda_graphs=True))
     assert p.runner is None and "cuda_graphs has no effect on cpu" in caplog.text
     assert not BatchRunner(p.model, "cpu", graphs=True).graphs
-    assert p.memory_stats() is None and p.device_info() == {}
+    assert p.memory_stats() is None and p.device_info() is None
 
 
 def test_submit_on_a_cpu_runs_at_once_and_equals_predict_batch(predictor: Predictor) -> None:

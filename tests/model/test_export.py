@@ -371,19 +371,21 @@ def test_openvino_fp32_on_the_authors_fixture(shared_dir: Path, fixture_net: CFN
 
 
 def test_numpy_preprocessing_has_the_bits_of_model_preprocess() -> None:
-    from model import backends
+    from cfnet_geometry import crop
+    from model import pipeline
+    from model.predictor import CFNET_INPUT
     from model.preprocess import IMAGENET_MEAN, IMAGENET_STD, crop_top_right, pad_top_right, to_normalized_tensor
 
     rng = np.random.default_rng(0)
     for shape in [(2, 70, 130, 3), (1, 64, 96, 1)]:
         images = rng.integers(0, 256, shape, dtype=np.uint8)
         ref = to_normalized_tensor(images if shape[-1] == 3 else images[..., 0])
-        got = backends.normalize(images, IMAGENET_MEAN, IMAGENET_STD)
+        got = pipeline.normalize(images, IMAGENET_MEAN, IMAGENET_STD)
         assert got.dtype == np.float32 and np.array_equal(got, ref.numpy())
-        padded, pad = backends.pad_top_right(got, 32)
+        padded, pads = pipeline.padded_batch([images], CFNET_INPUT)
         ref_padded, ref_pad = pad_top_right(ref)
-        assert pad == (ref_pad.top, ref_pad.right) and np.array_equal(padded, ref_padded.numpy())
-        assert np.array_equal(backends.crop_top_right(padded, pad), crop_top_right(ref_padded, ref_pad).numpy())
+        assert pads == [ref_pad] * shape[0] and np.array_equal(padded, ref_padded.numpy())
+        assert np.array_equal(crop(padded, pads[0]), crop_top_right(ref_padded, ref_pad).numpy())
 
 
 def test_exported_predictor_contract_and_errors(onnx_exports: OnnxExports) -> None:

@@ -238,10 +238,10 @@ def test_cuda_memory_stats_device_info_and_ieee_fp32() -> None:
     p = _gpu()
     p.predict_batch(*_batches()[0])
     stats = p.memory_stats()
-    assert stats is not None and stats["peak_allocated_bytes"] >= stats["allocated_bytes"] > 0
-    assert stats["reserved_bytes"] >= stats["allocated_bytes"]
+    assert stats is not None and stats.peak_allocated_bytes >= stats.allocated_bytes > 0
+    assert stats.reserved_bytes >= stats.allocated_bytes
     info = p.device_info()
-    assert str(info["uuid"]).startswith(("GPU-", "MIG-")) and int(info["total_memory_bytes"]) > 2**30
+    assert info is not None and str(info.uuid).startswith(("GPU-", "MIG-")) and info.total_memory_bytes > 2**30
     assert not torch.backends.cudnn.allow_tf32 and not torch.backends.cuda.matmul.allow_tf32
 
 
