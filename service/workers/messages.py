@@ -14,34 +14,56 @@ reports neither.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Literal, Protocol
 
 from service.workers.shm import BatchLayout
 
 
+class DeviceReport(Protocol):
+    """What a predictor's ``device_info()`` reports of its GPU (``model.pipeline.DeviceInfo``)."""
+
+    @property
+    def name(self) -> str: ...
+
+    @property
+    def total_memory_bytes(self) -> int: ...
+
+    @property
+    def uuid(self) -> str | None: ...
+
+    @property
+    def pci_bus_id(self) -> str | None: ...
+
+
+class MemoryReport(Protocol):
+    """What a predictor's ``memory_stats()`` reports of its GPU allocator, bytes (``model.pipeline.MemoryStats``)."""
+
+    @property
+    def allocated_bytes(self) -> int: ...
+
+    @property
+    def peak_allocated_bytes(self) -> int: ...
+
+    @property
+    def reserved_bytes(self) -> int: ...
+
+
 @dataclass(frozen=True)
 class GpuDevice:
-    """A CUDA device's identity (``model.predictor.Predictor.device_info()``)."""
+    """A CUDA device's identity: name, NVML-style uuid, PCI bus id, memory (bytes)."""
 
-    name: str | None = None
+    name: str
+    total_memory_bytes: int
     uuid: str | None = None
     pci_bus_id: str | None = None
-    total_memory_bytes: int | None = None
 
     @classmethod
-    def from_report(cls, report: Mapping[str, Any]) -> GpuDevice | None:
-        """The predictor's ``device_info()`` dict; None when it is empty (a CPU)."""
-        if not report:
+    def from_report(cls, report: DeviceReport | None) -> GpuDevice | None:
+        """The predictor's ``device_info()`` as the pipe carries it; None for None (a CPU)."""
+        if report is None:
             return None
-        total = report.get("total_memory_bytes")
-        return cls(
-            name=report.get("name"),
-            uuid=report.get("uuid"),
-            pci_bus_id=report.get("pci_bus_id"),
-            total_memory_bytes=None if total is None else int(total),
-        )
+        return cls(report.name, report.total_memory_bytes, report.uuid, report.pci_bus_id)
 
     def identity(self) -> dict[str, str]:
         """What NVML looks a device up by (``uuid`` and/or ``pci_bus_id``), for the GPU gauges."""
@@ -50,22 +72,18 @@ class GpuDevice:
 
 @dataclass(frozen=True)
 class GpuMemory:
-    """The worker's CUDA allocator, bytes (``model.predictor.Predictor.memory_stats()``)."""
+    """The worker's CUDA allocator, bytes."""
 
     allocated_bytes: int
     peak_allocated_bytes: int
     reserved_bytes: int
 
     @classmethod
-    def from_report(cls, report: Mapping[str, Any] | None) -> GpuMemory | None:
-        """The predictor's ``memory_stats()`` dict; None for None or {} (a CPU)."""
-        if not report:
+    def from_report(cls, report: MemoryReport | None) -> GpuMemory | None:
+        """The predictor's ``memory_stats()`` as the pipe carries it; None for None (a CPU)."""
+        if report is None:
             return None
-        return cls(
-            allocated_bytes=int(report.get("allocated_bytes", 0)),
-            peak_allocated_bytes=int(report.get("peak_allocated_bytes", 0)),
-            reserved_bytes=int(report.get("reserved_bytes", 0)),
-        )
+        return cls(report.allocated_bytes, report.peak_allocated_bytes, report.reserved_bytes)
 
 
 @dataclass(frozen=True)

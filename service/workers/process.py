@@ -9,13 +9,14 @@ The pipe carries the typed messages of :mod:`service.workers.messages` (images a
 in shared memory): :class:`Loaded`, :class:`Ready` or :class:`Fatal` once, then a
 :class:`BatchDone` or :class:`BatchFailed` for every :class:`RunBatch`, until :class:`Stop`.
 
-Overlap: a predictor with ``submit`` (model.predictor on CUDA) lets the worker start a batch and
-take its results later. When the front-end has handed over a second batch (``batches_per_worker``
-≥ 2) while the first computes, the worker submits it at once: its host copy, upload and
-normalisation run during the first batch's forward, and the first batch's download, cropping and
-shared-memory write run during the second's. At most :data:`MAX_IN_FLIGHT` batches are started
-and unfinished; results go back in order. With one batch per worker at a time there is nothing to
-overlap with, and the loop is the plain receive, run, answer.
+Every batch is started with the predictor's ``submit`` and answered once its results are taken.
+A CPU predictor runs the batch at submission, so there the loop is the plain receive, run,
+answer. A CUDA one (model.predictor on CUDA) returns before the forward ran: when the front-end
+has handed over a second batch (``batches_per_worker`` ≥ 2) while the first computes, the worker
+submits it at once, so its host copy, upload and normalisation run during the first batch's
+forward, and the first batch's download, cropping and shared-memory write run during the
+second's. At most :data:`MAX_IN_FLIGHT` batches are started and unfinished; results go back in
+order.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
-from typing import Any, Protocol
+from typing import Protocol
 
 import numpy as np
 
@@ -38,11 +39,13 @@ from service.logs import configure_logging
 from service.workers.messages import (
     BatchDone,
     BatchFailed,
+    DeviceReport,
     Fatal,
     GpuDevice,
     GpuMemory,
     Loaded,
     LoadedModel,
+    MemoryReport,
     Ready,
     RunBatch,
     Stop,
@@ -71,12 +74,49 @@ class PairPrediction(Protocol):
     def uncertainty(self) -> np.ndarray: ...
 
 
+class PendingBatch(Protocol):
+    """A batch the predictor started (model.pipeline.PendingPredictions)."""
+
+    #: host seconds the submission took; the forward's own seconds once :meth:`result` returned
+    prep_s: float
+    forward_s: float | None
+
+    def ready(self) -> bool: ...
+
+    def result(self) -> Sequence[PairPrediction]: ...
+
+
 class BatchPredictor(Protocol):
-    weights_id: str
-    random_weights: bool
-    device: str
+    """What the worker needs of a predictor (model.pipeline.PairPipeline, or a test's fake)."""
+
+    @property
+    def weights_id(self) -> str: ...
+
+    @property
+    def random_weights(self) -> bool: ...
+
+    @property
+    def device(self) -> str: ...
+
+    @property
+    def max_disparity(self) -> int | None: ...
+
+    @property
+    def activation(self) -> str | None: ...
+
+    @property
+    def precision(self) -> str: ...
+
+    @property
+    def precision_note(self) -> str | None: ...
 
     def predict_batch(self, lefts: Sequence[np.ndarray], rights: Sequence[np.ndarray]) -> Sequence[PairPrediction]: ...
+
+    def submit(self, lefts: Sequence[np.ndarray], rights: Sequence[np.ndarray]) -> PendingBatch: ...
+
+    def device_info(self) -> DeviceReport | None: ...
+
+    def memory_stats(self) -> MemoryReport | None: ...
 
 
 def build_predictor(spec: WorkerSpec) -> BatchPredictor:
@@ -117,45 +157,14 @@ def warmup_pair(shape: tuple[int, int], seed: int = 1234) -> tuple[np.ndarray, n
     return left, np.roll(left, -4, axis=1)
 
 
-def _device_info(predictor: BatchPredictor) -> GpuDevice | None:
-    """The CUDA device's name, uuid and PCI bus id (model.predictor.Predictor.device_info), else None."""
-    info = getattr(predictor, "device_info", None)
-    return GpuDevice.from_report(info()) if callable(info) else None
-
-
-def _gpu_memory(predictor: BatchPredictor) -> GpuMemory | None:
-    """A CUDA predictor's allocator bytes (model.predictor.Predictor.memory_stats), else None."""
-    stats = getattr(predictor, "memory_stats", None)
-    return GpuMemory.from_report(stats()) if callable(stats) else None
-
-
-def _run_batch(predictor: BatchPredictor, attacher: SlotAttacher, conn: Connection, msg: RunBatch) -> None:
-    batch_id, layout = msg.batch_id, msg.layout
-    try:
-        attacher.forget(set(msg.live_slots))
-        buf = attacher.get(msg.slot_name)
-        t0 = time.perf_counter()
-        lefts = [image_view(buf, p, "left") for p in layout.pairs]
-        rights = [image_view(buf, p, "right") for p in layout.pairs]
-        t1 = time.perf_counter()
-        predictions = predictor.predict_batch(lefts, rights)
-        t2 = time.perf_counter()
-        if len(predictions) != len(layout.pairs):
-            raise RuntimeError(f"predictor returned {len(predictions)} results for {len(layout.pairs)} pairs")
-        for pair, prediction in zip(layout.pairs, predictions, strict=True):
-            map_view(buf, pair, "disparity")[...] = prediction.disparity
-            map_view(buf, pair, "uncertainty")[...] = prediction.uncertainty
-        del lefts, rights, predictions
-        t3 = time.perf_counter()
-    except ValueError as exc:  # model.predictor.InputError is a ValueError
+def _failed(batch_id: int, exc: Exception, submitting: bool) -> BatchFailed:
+    """The answer of a batch that did not run: a ValueError at submission is the predictor refusing
+    its input (model.pipeline.InputError is one), anything else a failure of the run."""
+    if submitting and isinstance(exc, ValueError):
         logger.warning("batch %d refused by the predictor: %s", batch_id, exc)
-        conn.send(BatchFailed(batch_id, "input", str(exc)))
-        return
-    except Exception as exc:
-        logger.exception("batch %d failed", batch_id)
-        conn.send(BatchFailed(batch_id, "runtime", f"{type(exc).__name__}: {exc}"))
-        return
-    conn.send(BatchDone(batch_id, t2 - t1, (t1 - t0) + (t3 - t2), _gpu_memory(predictor)))
+        return BatchFailed(batch_id, "input", str(exc))
+    logger.error("batch %d failed", batch_id, exc_info=exc)
+    return BatchFailed(batch_id, "runtime", f"{type(exc).__name__}: {exc}")
 
 
 @dataclass
@@ -163,39 +172,33 @@ class _Started:
     """A batch submitted to the predictor and not yet answered."""
 
     batch_id: int
-    buf: Any
+    buf: memoryview
     layout: BatchLayout
-    pending: Any  # model.predictor.PendingPredictions
+    pending: PendingBatch
     io_s: float
     started: float
     overlapped: bool  # another batch was in flight when this one was submitted
 
 
 def _start_batch(
-    predictor: BatchPredictor, attacher: SlotAttacher, conn: Connection, msg: RunBatch, overlapped: bool
-) -> _Started | None:
-    """Submit a batch (the image views are copied at submission); errors are answered here."""
-    batch_id, layout = msg.batch_id, msg.layout
+    predictor: BatchPredictor, attacher: SlotAttacher, msg: RunBatch, overlapped: bool
+) -> _Started | BatchFailed:
+    """Submit a batch (the image views are copied at submission), or the answer of its failure."""
     try:
         attacher.forget(set(msg.live_slots))
         buf = attacher.get(msg.slot_name)
         t0 = time.perf_counter()
-        lefts = [image_view(buf, p, "left") for p in layout.pairs]
-        rights = [image_view(buf, p, "right") for p in layout.pairs]
+        lefts = [image_view(buf, p, "left") for p in msg.layout.pairs]
+        rights = [image_view(buf, p, "right") for p in msg.layout.pairs]
         t1 = time.perf_counter()
-        pending = predictor.submit(lefts, rights)  # type: ignore[attr-defined]
-        return _Started(batch_id, buf, layout, pending, t1 - t0, t1, overlapped)
-    except ValueError as exc:  # model.predictor.InputError is a ValueError
-        logger.warning("batch %d refused by the predictor: %s", batch_id, exc)
-        conn.send(BatchFailed(batch_id, "input", str(exc)))
+        pending = predictor.submit(lefts, rights)
     except Exception as exc:
-        logger.exception("batch %d failed", batch_id)
-        conn.send(BatchFailed(batch_id, "runtime", f"{type(exc).__name__}: {exc}"))
-    return None
+        return _failed(msg.batch_id, exc, submitting=True)
+    return _Started(msg.batch_id, buf, msg.layout, pending, t1 - t0, t1, overlapped)
 
 
-def _finish_batch(predictor: BatchPredictor, conn: Connection, job: _Started) -> None:
-    """Wait for a started batch, write its maps into shared memory and answer."""
+def _finish_batch(predictor: BatchPredictor, job: _Started) -> BatchDone | BatchFailed:
+    """Wait for a started batch and write its maps into shared memory; its answer."""
     try:
         predictions = job.pending.result()
         t2 = time.perf_counter()
@@ -207,31 +210,28 @@ def _finish_batch(predictor: BatchPredictor, conn: Connection, job: _Started) ->
         del predictions
         t3 = time.perf_counter()
     except Exception as exc:
-        logger.exception("batch %d failed", job.batch_id)
-        conn.send(BatchFailed(job.batch_id, "runtime", f"{type(exc).__name__}: {exc}"))
-        return
-    # Alone, the batch's predict time is its wall time, as in _run_batch. Overlapped, its wall
-    # time includes waiting behind the other batch: count its own host work and device forward.
+        return _failed(job.batch_id, exc, submitting=False)
+    # Alone, the batch's predict time is its wall time from submission. Overlapped, its wall time
+    # includes waiting behind the other batch: count its own host work and device forward.
     wall = t2 - job.started
     own = job.pending.prep_s + (job.pending.forward_s if job.pending.forward_s is not None else wall)
     predict_s = min(wall, own) if job.overlapped else wall
-    conn.send(BatchDone(job.batch_id, predict_s, job.io_s + (t3 - t2), _gpu_memory(predictor)))
+    return BatchDone(job.batch_id, predict_s, job.io_s + (t3 - t2), GpuMemory.from_report(predictor.memory_stats()))
 
 
 def _serve(predictor: BatchPredictor, attacher: SlotAttacher, conn: Connection, index: int) -> None:
-    """The batch loop: receive, run, answer; overlapping two batches when the predictor can."""
-    overlap = callable(getattr(predictor, "submit", None))
+    """The batch loop: receive, start, answer; two batches overlap when the predictor's run at once."""
     started: deque[_Started] = deque()
     try:
         while True:
             if started:
                 if started[0].pending.ready():  # done (a CPU predictor's batch is done at submission)
-                    _finish_batch(predictor, conn, started.popleft())
+                    conn.send(_finish_batch(predictor, started.popleft()))
                     continue
                 if len(started) < MAX_IN_FLIGHT and conn.poll():
                     msg = conn.recv()  # take the next batch now: it uploads while this one computes
                 elif len(started) >= MAX_IN_FLIGHT:
-                    _finish_batch(predictor, conn, started.popleft())  # waits for the device
+                    conn.send(_finish_batch(predictor, started.popleft()))  # waits for the device
                     continue
                 else:
                     conn.poll(_POLL_S)
@@ -241,16 +241,15 @@ def _serve(predictor: BatchPredictor, attacher: SlotAttacher, conn: Connection, 
             if isinstance(msg, Stop):
                 break
             if isinstance(msg, RunBatch):
-                if overlap:
-                    job = _start_batch(predictor, attacher, conn, msg, overlapped=bool(started))
-                    if job is not None:
-                        started.append(job)
+                job = _start_batch(predictor, attacher, msg, overlapped=bool(started))
+                if isinstance(job, BatchFailed):
+                    conn.send(job)
                 else:
-                    _run_batch(predictor, attacher, conn, msg)
+                    started.append(job)
             else:
                 logger.error("worker %d: unknown message %r", index, type(msg).__name__)
         while started:
-            _finish_batch(predictor, conn, started.popleft())
+            conn.send(_finish_batch(predictor, started.popleft()))
     except (EOFError, OSError):
         logger.warning("worker %d: front-end went away, exiting", index)
 
@@ -279,15 +278,15 @@ def worker_main(spec: WorkerSpec, conn: Connection) -> None:
                 weights_id=predictor.weights_id,
                 random_weights=predictor.random_weights,
                 device=predictor.device,
-                max_disparity=getattr(predictor, "max_disparity", spec.max_disparity),
-                activation=getattr(predictor, "activation", spec.activation),
-                precision=getattr(predictor, "precision", spec.precision),
-                precision_note=getattr(predictor, "precision_note", None),
+                max_disparity=predictor.max_disparity,
+                activation=predictor.activation,
+                precision=predictor.precision,
+                precision_note=predictor.precision_note,
                 backend=spec.backend,
                 pid=os.getpid(),
                 threads=spec.num_threads,
                 load_s=load_s,
-                gpu=_device_info(predictor),
+                gpu=GpuDevice.from_report(predictor.device_info()),
             )
         )
     )
@@ -305,7 +304,7 @@ def worker_main(spec: WorkerSpec, conn: Connection) -> None:
         warmup_s,
         spec.num_threads,
     )
-    conn.send(Ready(warmup_s, _gpu_memory(predictor)))
+    conn.send(Ready(warmup_s, GpuMemory.from_report(predictor.memory_stats())))
     attacher = SlotAttacher()
     try:
         _serve(predictor, attacher, conn, spec.index)

@@ -19,6 +19,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from service.metrics import Metrics
+from service.workers.messages import GpuDevice, GpuMemory
 from service.workers.spec import WorkerSpec
 from tests.service.fakes.predictor import FakePrediction, FakePredictor, marker
 from tests.service.helpers import parse_metrics
@@ -71,12 +72,12 @@ class FakeDevicePredictor(FakePredictor):
     def predict_batch(self, lefts: Sequence[np.ndarray], rights: Sequence[np.ndarray]) -> list[FakePrediction]:
         return self.submit(lefts, rights).result()
 
-    def device_info(self) -> dict[str, str | int]:
-        return {"name": "Fake GPU", "uuid": UUID, "pci_bus_id": "0000:17:00.0", "total_memory_bytes": 80 * 2**30}
+    def device_info(self) -> GpuDevice:
+        return GpuDevice(name="Fake GPU", total_memory_bytes=80 * 2**30, uuid=UUID, pci_bus_id="0000:17:00.0")
 
-    def memory_stats(self) -> dict[str, int]:
+    def memory_stats(self) -> GpuMemory:
         peak = PEAK_BASE + self.batches * 2**20
-        return {"allocated_bytes": PEAK_BASE // 2, "peak_allocated_bytes": peak, "reserved_bytes": peak * 2}
+        return GpuMemory(allocated_bytes=PEAK_BASE // 2, peak_allocated_bytes=peak, reserved_bytes=peak * 2)
 
 
 def build_predictor(spec: WorkerSpec) -> FakeDevicePredictor:

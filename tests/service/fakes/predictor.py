@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cfnet_geometry import padded_shape
+from model.pipeline import DonePredictions
 from service.workers.spec import WorkerSpec
 
 
@@ -38,6 +39,10 @@ class FakePredictor:
         self.weights_id = "fake-weights"
         self.random_weights = True
         self.device = spec.device
+        self.max_disparity = spec.max_disparity
+        self.activation = spec.activation
+        self.precision = spec.precision
+        self.precision_note: str | None = None
         self.delay = float(os.environ.get("CFNET_FAKE_DELAY_S", "0.2"))
         self.log = os.environ.get("CFNET_FAKE_LOG")
 
@@ -53,6 +58,18 @@ class FakePredictor:
             FakePrediction(left[..., 0].astype(np.float32), right[..., 1].astype(np.float32))
             for left, right in zip(lefts, rights, strict=True)
         ]
+
+    def submit(self, lefts: Sequence[np.ndarray], rights: Sequence[np.ndarray]) -> DonePredictions:
+        """The batch run at once, as a CPU predictor's is."""
+        t0 = time.perf_counter()
+        predictions = self.predict_batch(lefts, rights)
+        return DonePredictions(predictions, time.perf_counter() - t0)
+
+    def device_info(self) -> None:
+        return None
+
+    def memory_stats(self) -> None:
+        return None
 
 
 def build_predictor(spec: WorkerSpec) -> FakePredictor:
