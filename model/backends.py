@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -108,8 +109,8 @@ class ModelInfo:
                 max_side=int(meta["cfnet.max_side"]),
                 max_batch=int(meta["cfnet.max_batch"]),
                 fixed_size=(int(fh), int(fw)) if fixed else None,
-                mean=tuple(float(v) for v in norm["mean"]),  # type: ignore[arg-type]
-                std=tuple(float(v) for v in norm["std"]),  # type: ignore[arg-type]
+                mean=_rgb(norm["mean"]),
+                std=_rgb(norm["std"]),
             )
         except (KeyError, ValueError, TypeError) as exc:
             raise ModelFileError(
@@ -119,6 +120,12 @@ class ModelInfo:
         if info.outputs[:2] != ("disparity", "uncertainty"):
             raise ModelFileError(f"{source}: outputs {info.outputs} do not start with disparity, uncertainty")
         return info
+
+
+def _rgb(values: Sequence[float]) -> tuple[float, float, float]:
+    """Three per-channel numbers of the metadata's JSON (ValueError unless there are three)."""
+    r, g, b = (float(v) for v in values)
+    return r, g, b
 
 
 def read_model_metadata(path: str) -> dict[str, str]:
@@ -259,18 +266,17 @@ class ExportedPredictor(PairPipeline):
 
 
 def build_runtime_predictor(
-    backend: str, model_file: str | None, num_threads: int, precision: str = "fp32", device: str = "cpu"
+    backend: RuntimeName,
+    model_file: str | None,
+    num_threads: int,
+    precision: Literal["fp32", "bf16", "fp16", "auto"] = "fp32",
+    device: str = "cpu",
 ) -> ExportedPredictor:
-    """The worker's entry point: validate the names and build an :class:`ExportedPredictor`."""
+    """The worker's entry point: the service's precision setting for a runtime, and the predictor."""
     if model_file is None:
         raise ModelFileError(f"the {backend} backend needs a model file (--model-file, CFNET_MODEL_FILE)")
-    if backend not in ("onnxruntime", "openvino"):
-        raise ValueError(f"backend must be onnxruntime or openvino, got {backend!r}")
-    if precision == "auto":
-        # fp32: OpenVINO's bf16 is offered on request only (docs/export.md has its accuracy).
-        precision = "fp32"
-    if precision not in ("fp32", "bf16"):
+    if precision not in ("fp32", "bf16", "auto"):
         raise ValueError(f"precision {precision!r}: the {backend} backend takes fp32 or bf16")
-    return ExportedPredictor(
-        RuntimeConfig(backend, model_file, num_threads, precision, device)  # type: ignore[arg-type]
-    )
+    # auto is fp32: OpenVINO's bf16 is offered on request only (docs/export.md has its accuracy).
+    runs: RuntimePrecision = "bf16" if precision == "bf16" else "fp32"
+    return ExportedPredictor(RuntimeConfig(backend, model_file, num_threads, runs, device))

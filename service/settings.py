@@ -16,6 +16,14 @@ from typing import Annotated, Literal
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+#: The settings' choices, named once: the worker's spec (service/workers/spec.py) carries them as they are.
+Activation = Literal["mish", "relu"]
+Precision = Literal["fp32", "bf16", "fp16", "auto"]
+Backend = Literal["torch", "onnxruntime", "openvino"]
+LogLevel = Literal["debug", "info", "warning", "error"]
+LogFormat = Literal["text", "json"]
+OmpWaitPolicy = Literal["PASSIVE", "ACTIVE"]
+
 #: The weights the repository ships (trained by ``python -m model.train``; see docs/training.md).
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[1] / "weights" / "cfnet_synthetic.fp16.pt"
 
@@ -75,10 +83,10 @@ class Settings(BaseSettings):
         description="maximum disparity of the network, a multiple of 32 (null: the checkpoint's own, "
         "recorded by model.train export, else 256)",
     )
-    activation: Literal["mish", "relu"] | None = Field(
+    activation: Activation | None = Field(
         None, description="activation the weights were trained with (null: the checkpoint's own, else mish)"
     )
-    precision: Literal["fp32", "bf16", "fp16", "auto"] = Field(
+    precision: Precision = Field(
         "fp32",
         description="inference precision: fp32 (conformance; IEEE fp32 on CUDA, no TF32), bf16 (the mixed-precision "
         "fast path, on CUDA and on CPUs, used on a CPU only with AMX or AVX-512-BF16 unless --force-precision), fp16 "
@@ -93,7 +101,7 @@ class Settings(BaseSettings):
         "first batch and replay it afterwards (same bits as eager; each capture costs about three forwards and "
         "keeps its own activation memory); no effect on CPU workers",
     )
-    backend: Literal["torch", "onnxruntime", "openvino"] = Field(
+    backend: Backend = Field(
         "torch",
         description="what runs the network: torch (the checkpoint), or onnxruntime / openvino (the exported "
         "--model-file of python -m model.export onnx; extras [onnx], [openvino]; openvino also takes "
@@ -115,15 +123,15 @@ class Settings(BaseSettings):
     max_upload_bytes: int = Field(
         64 * 1024 * 1024, ge=1024, description="most bytes of one request body (both images and fields)"
     )
-    log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="log level")
-    log_format: Literal["text", "json"] = Field("text", description="log lines as text or JSON")
+    log_level: LogLevel = Field("info", description="log level")
+    log_format: LogFormat = Field("text", description="log lines as text or JSON")
     worker_threads: int | None = Field(
         None,
         ge=1,
         description="intra-op threads of each worker (null: the cores this process may use, "
         "split between the CPU workers)",
     )
-    omp_wait_policy: Literal["PASSIVE", "ACTIVE"] = Field(
+    omp_wait_policy: OmpWaitPolicy = Field(
         "PASSIVE", description="OMP_WAIT_POLICY of the workers; ACTIVE spins idle OpenMP threads"
     )
     decode_threads: int = Field(2, ge=1, le=64, description="threads that decode and encode images in the front-end")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from service.settings import Settings
+from service.settings import Activation, Backend, LogFormat, LogLevel, OmpWaitPolicy, Precision, Settings
 
 #: The module the worker builds its predictor from (a test names a numpy fake instead).
 DEFAULT_PREDICTOR = "model.predictor"
@@ -22,19 +22,19 @@ class WorkerSpec:
     allow_random_weights: bool
     seed: int
     max_disparity: int | None
-    activation: str | None
-    precision: str
+    activation: Activation | None
+    precision: Precision
     num_threads: int
-    omp_wait_policy: str
+    omp_wait_policy: OmpWaitPolicy
     warmup_shape: tuple[int, int]
-    log_level: str
-    log_format: str
+    log_level: LogLevel
+    log_format: LogFormat
     #: Module with the predictor: ``model.predictor``, or a test module exposing
     #: ``build_predictor(spec) -> BatchPredictor`` (used by the engine's own tests).
     predictor_module: str = DEFAULT_PREDICTOR
     #: ``torch`` (the checkpoint through model.predictor) or ``onnxruntime`` / ``openvino``
     #: (``model_file`` through model.backends, which never imports torch).
-    backend: str = "torch"
+    backend: Backend = "torch"
     model_file: str | None = None
     #: run bf16 on a CPU without AMX / AVX-512-BF16 anyway (model.predictor falls back to fp32 otherwise)
     force_precision: bool = False
