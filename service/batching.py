@@ -18,7 +18,7 @@ import contextlib
 import itertools
 import time
 from collections import deque
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -45,6 +45,17 @@ class QueuedRequest:
     @property
     def key(self) -> tuple[int, int]:
         return padded_shape(int(self.left.shape[0]), int(self.left.shape[1]))
+
+
+def fail_requests(requests: Iterable[QueuedRequest], error: ServiceError) -> int:
+    """Set ``error`` on every request not answered yet (the others were cancelled, timed out or
+    answered); returns how many it failed. The one place a waiting request is failed."""
+    failed = 0
+    for request in requests:
+        if not request.future.done():
+            request.future.set_exception(error)
+            failed += 1
+    return failed
 
 
 class ShapeBatchQueue:
@@ -93,12 +104,7 @@ class ShapeBatchQueue:
 
     def fail_all(self, error: ServiceError) -> int:
         """Set ``error`` on every queued request and empty the queue; returns how many."""
-        failed = 0
-        for bucket in self._buckets.values():
-            for request in bucket:
-                if not request.future.done():
-                    request.future.set_exception(error)
-                    failed += 1
+        failed = fail_requests(self, error)
         self._buckets.clear()
         self._count = 0
         return failed

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from service.batching import QueuedRequest, ShapeBatchQueue
+from service.batching import QueuedRequest, ShapeBatchQueue, fail_requests
 from service.engine.admission import Admission, AdmissionGate, Phase
 from service.engine.model_info import RANDOM_WEIGHTS_WARNING, ModelInfo, build_model_info
 from service.engine.results import EngineResult
@@ -42,6 +42,10 @@ from service.workers.handle import Reservation, WorkerHandle, WorkerState
 from service.workers.spec import DEFAULT_PREDICTOR, WorkerSpec
 
 logger = logging.getLogger(__name__)
+
+#: Why queued requests fail when no worker can take them (a crash restarts the worker).
+_NO_WORKER = "no worker is ready (the worker died and is restarting); retry shortly"
+
 
 @dataclass(frozen=True)
 class _PairOutput:
@@ -241,9 +245,7 @@ class Engine:
         if self._capacity is not None:
             self._capacity.set()
         if self._queue is not None and len(self._queue) and not any(w.ready for w in self.workers):
-            failed = self._queue.fail_all(
-                NoWorkerReadyError("no worker is ready (the worker died and is restarting); retry shortly")
-            )
+            failed = self._queue.fail_all(NoWorkerReadyError(_NO_WORKER))
             logger.warning("no worker ready: failed %d queued request(s)", failed)
         if self.workers and all(w.state is WorkerState.FAILED for w in self.workers):
             errors = "; ".join(sorted({w.fatal_error or "unknown error" for w in self.workers}))
@@ -281,10 +283,7 @@ class Engine:
             self.metrics.queue_depth.set(len(self._queue))
             worker = self._pick_worker()
             if worker is None:
-                error = NoWorkerReadyError("no worker is ready (the worker died and is restarting); retry shortly")
-                for request in batch:
-                    if not request.future.done():
-                        request.future.set_exception(error)
+                fail_requests(batch, NoWorkerReadyError(_NO_WORKER))
                 continue
             batch_id = next(self._batch_ids)
             reservation = worker.reserve(batch_id, len(batch))
@@ -304,16 +303,11 @@ class Engine:
             if len(output.maps) != len(batch):
                 raise InferenceFailedError(f"the worker returned {len(output.maps)} results for {len(batch)} pairs")
         except ServiceError as error:
-            for request in batch:
-                if not request.future.done():
-                    request.future.set_exception(error)
+            fail_requests(batch, error)
             return
         except Exception as exc:  # a bug: still resolve every future, never leave one hanging
             logger.exception("batch %d failed", batch_id)
-            failure = InferenceFailedError(f"batch failed: {type(exc).__name__}: {exc}")
-            for request in batch:
-                if not request.future.done():
-                    request.future.set_exception(failure)
+            fail_requests(batch, InferenceFailedError(f"batch failed: {type(exc).__name__}: {exc}"))
             return
         elapsed = time.monotonic() - dispatched
         self._batch_seconds_ewma = (
