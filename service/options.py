@@ -1,8 +1,10 @@
-"""Transport-neutral request options, deadlines and the depth / validity post-processing."""
+"""Transport-neutral request options, deadlines and the depth / validity post-processing.
+
+The options' checks are :mod:`service.validation`'s, like every other check of a request.
+"""
 
 from __future__ import annotations
 
-import math
 import re
 import time
 import uuid
@@ -10,16 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from service.errors import InvalidParameterError
+from service import validation
 from service.settings import Settings
-
-
-def _finite(name: str, value: float) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise InvalidParameterError(f"{name} must be a number, got {value!r}")
-    if not math.isfinite(value):
-        raise InvalidParameterError(f"{name} must be finite, got {value!r}")
-    return float(value)
 
 
 @dataclass(frozen=True)
@@ -41,17 +35,9 @@ class InferenceOptions:
         baseline_m: float | None = None,
         max_uncertainty: float | None = None,
     ) -> InferenceOptions:
-        """Validated options; raises :class:`InvalidParameterError` naming the bad value."""
-        if (focal_px is None) != (baseline_m is None):
-            raise InvalidParameterError(
-                f"focal_px and baseline_m go together (got focal_px={focal_px}, baseline_m={baseline_m})"
-            )
-        if focal_px is not None and _finite("focal_px", focal_px) <= 0:
-            raise InvalidParameterError(f"focal_px must be > 0, got {focal_px}")
-        if baseline_m is not None and _finite("baseline_m", baseline_m) <= 0:
-            raise InvalidParameterError(f"baseline_m must be > 0, got {baseline_m}")
-        if max_uncertainty is not None and _finite("max_uncertainty", max_uncertainty) < 0:
-            raise InvalidParameterError(f"max_uncertainty must be >= 0, got {max_uncertainty}")
+        """Validated options (:func:`service.validation.check_options`); raises
+        :class:`~service.errors.InvalidParameterError` naming the bad value."""
+        validation.check_options(focal_px, baseline_m, max_uncertainty)
         return cls(
             focal_px=None if focal_px is None else float(focal_px),
             baseline_m=None if baseline_m is None else float(baseline_m),
@@ -68,12 +54,7 @@ def resolve_deadline(timeout_s: float | None, settings: Settings, now: float | N
     start = time.monotonic() if now is None else now
     if timeout_s is None:
         return start + settings.default_timeout_s
-    value = _finite("timeout_s", timeout_s)
-    if value <= 0:
-        raise InvalidParameterError(f"timeout_s must be > 0, got {timeout_s}")
-    if value > settings.max_timeout_s:
-        raise InvalidParameterError(f"timeout_s {timeout_s} exceeds the maximum of {settings.max_timeout_s}")
-    return start + value
+    return start + validation.check_timeout(timeout_s, settings.max_timeout_s)
 
 
 def validity_mask(uncertainty: np.ndarray, max_uncertainty: float) -> np.ndarray:

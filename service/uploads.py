@@ -1,7 +1,8 @@
 """Decoding of uploaded images, the server's side of both transports (CPU-bound: run it in a thread pool).
 
 Decoding reads each image's header first and checks format, size and pixel count before
-any pixel buffer is allocated, so a decompression bomb is refused at the cost of a header.
+any pixel buffer is allocated, so a decompression bomb is refused at the cost of a header (the
+limits and their messages are :mod:`service.validation`'s, shared with gRPC's raw images).
 Images become ``H x W x 3`` uint8 RGB: grayscale is replicated to three channels, alpha is
 dropped, and 16-bit samples keep their high byte (as Pillow does for 16-bit RGB files). The
 encoders of the answers are the wire's (:mod:`service.wire.encoders`), shared with the client.
@@ -16,14 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
-from cfnet_geometry import MIN_SIDE
-from service.errors import (
-    BadImageError,
-    ImageSizeMismatchError,
-    ImageTooSmallError,
-    PayloadTooLargeError,
-    UnsupportedFormatError,
-)
+from service import validation
+from service.errors import BadImageError, PayloadTooLargeError, UnsupportedFormatError
 
 #: Pillow format names accepted as input (the PPM plugin reads PPM, PGM and PBM).
 ACCEPTED_FORMATS = ("PNG", "JPEG", "PPM")
@@ -40,6 +35,11 @@ class ImageInfo:
     mode: str
     width: int
     height: int
+
+    @property
+    def size(self) -> validation.Size:
+        """(width, height), px."""
+        return self.width, self.height
 
 
 def _open(data: bytes, name: str, max_pixels: int) -> tuple[Image.Image, ImageInfo]:
@@ -60,11 +60,11 @@ def _open(data: bytes, name: str, max_pixels: int) -> tuple[Image.Image, ImageIn
             raise BadImageError(f"{name}: not a readable image header ({exc})") from exc
     width, height = image.size
     info = ImageInfo(format=image.format or "?", mode=image.mode, width=width, height=height)
-    if width * height > max_pixels:
+    try:
+        validation.check_pixels(name, info.size, max_pixels)
+    except PayloadTooLargeError:
         image.close()
-        raise PayloadTooLargeError(
-            f"{name}: {width}x{height} = {width * height} pixels exceeds the limit of {max_pixels}"
-        )
+        raise
     if info.mode not in _EIGHT_BIT_MODES and info.mode not in _SIXTEEN_BIT_MODES:
         image.close()
         raise UnsupportedFormatError(f"{name}: {info.format} image mode {info.mode!r} is not supported")
@@ -112,8 +112,7 @@ def decode_image(data: bytes, name: str, max_pixels: int) -> np.ndarray:
     """Decode one image to ``H x W x 3`` uint8 RGB, refusing oversized images before decoding."""
     image, info = _open(data, name, max_pixels)
     try:
-        if min(info.width, info.height) < MIN_SIDE:
-            raise ImageTooSmallError(f"{name}: {info.width}x{info.height} is smaller than {MIN_SIDE} px on a side")
+        validation.check_min_side(name, info.size)
         return _to_rgb8(image, name)
     finally:
         image.close()
@@ -121,14 +120,5 @@ def decode_image(data: bytes, name: str, max_pixels: int) -> np.ndarray:
 
 def decode_pair(left: bytes, right: bytes, max_pixels: int) -> tuple[np.ndarray, np.ndarray]:
     """Decode a stereo pair after checking both headers (formats, limits, equal sizes)."""
-    left_info = probe_image(left, "left", max_pixels)
-    right_info = probe_image(right, "right", max_pixels)
-    for name, info in (("left", left_info), ("right", right_info)):
-        if min(info.width, info.height) < MIN_SIDE:
-            raise ImageTooSmallError(f"{name}: {info.width}x{info.height} is smaller than {MIN_SIDE} px on a side")
-    if (left_info.width, left_info.height) != (right_info.width, right_info.height):
-        raise ImageSizeMismatchError(
-            f"left is {left_info.width}x{left_info.height} but right is "
-            f"{right_info.width}x{right_info.height}; a rectified pair has equal sizes"
-        )
+    validation.check_pair(probe_image(left, "left", max_pixels).size, probe_image(right, "right", max_pixels).size)
     return decode_image(left, "left", max_pixels), decode_image(right, "right", max_pixels)

@@ -32,7 +32,8 @@ ROBOT = ("service.client", "service.ros2")
 WIRE = ("service.wire",)
 #: The server's shared pieces (the bottom layer of its contract), drawn as one node.
 SHARED = frozenset(
-    f"service.{m}" for m in ("batching", "uploads", "options", "metrics", "gpu_metrics", "settings", "errors", "logs")
+    f"service.{m}"
+    for m in ("batching", "uploads", "validation", "options", "metrics", "gpu_metrics", "settings", "errors", "logs")
 )
 SHARED_NODE = "service.shared"
 

@@ -1,8 +1,9 @@
-"""The server's checks of the images of a ``cfnet.v1`` frame: the HTTP API's limits, applied to gRPC.
+"""The images of a ``cfnet.v1`` frame, decoded under the HTTP API's limits.
 
-Decoding an input image applies the same limits as the HTTP API (pixel count before any
-decoding, minimum side, equal sizes); the array/message conversions both sides use are the
-wire's (:mod:`service.wire.messages`).
+Decoding an input image applies the same checks as the HTTP API (:mod:`service.validation`:
+encoded bytes, pixel count before any decoding, minimum side, equal sizes); what is gRPC's own is
+the layout of a raw image (channels, shape, byte count). The array/message conversions both sides
+use are the wire's (:mod:`service.wire.messages`).
 """
 
 from __future__ import annotations
@@ -11,14 +12,8 @@ from typing import Any
 
 import numpy as np
 
-from cfnet_geometry import MIN_SIDE
-from service import uploads
-from service.errors import (
-    ImageSizeMismatchError,
-    ImageTooSmallError,
-    InvalidParameterError,
-    PayloadTooLargeError,
-)
+from service import uploads, validation
+from service.errors import InvalidParameterError
 
 _RAW_CHANNELS = (1, 3, 4)
 
@@ -29,17 +24,13 @@ def _raw_to_rgb(raw: Any, name: str, max_pixels: int) -> np.ndarray:
         raise InvalidParameterError(f"{name}.raw.channels must be 1, 3 or 4, got {channels}")
     if height <= 0 or width <= 0:
         raise InvalidParameterError(f"{name}.raw has shape {height}x{width}x{channels}; height and width must be > 0")
-    if height * width > max_pixels:
-        raise PayloadTooLargeError(
-            f"{name}: {width}x{height} = {width * height} pixels exceeds the limit of {max_pixels}"
-        )
+    validation.check_pixels(name, (width, height), max_pixels)
     expected = height * width * channels
     if len(raw.data) != expected:
         raise InvalidParameterError(
             f"{name}.raw.data has {len(raw.data)} bytes but {height}x{width}x{channels} needs {expected}"
         )
-    if min(height, width) < MIN_SIDE:
-        raise ImageTooSmallError(f"{name}: {width}x{height} is smaller than {MIN_SIDE} px on a side")
+    validation.check_min_side(name, (width, height))
     pixels = np.frombuffer(raw.data, dtype=np.uint8).reshape(height, width, channels)
     if channels == 1:
         return np.ascontiguousarray(np.repeat(pixels, 3, axis=2))
@@ -66,8 +57,7 @@ def decode_frame_images(frame: Any, max_pixels: int, max_encoded_bytes: int) -> 
             raise InvalidParameterError(f"frame.{name} is missing")
     left_kind, right_kind = _kind(frame.left, "left"), _kind(frame.right, "right")
     encoded = sum(len(img.encoded) for img in (frame.left, frame.right) if img.WhichOneof("data") == "encoded")
-    if encoded > max_encoded_bytes:
-        raise PayloadTooLargeError(f"the encoded images have {encoded} bytes, over the limit of {max_encoded_bytes}")
+    validation.check_bytes("the encoded images", encoded, max_encoded_bytes)
     if left_kind == right_kind == "encoded":
         return uploads.decode_pair(frame.left.encoded, frame.right.encoded, max_pixels)
     if left_kind == "encoded":
@@ -81,9 +71,5 @@ def decode_frame_images(frame: Any, max_pixels: int, max_encoded_bytes: int) -> 
         else:
             images.append(uploads.decode_image(image.encoded, name, max_pixels))
     left, right = images
-    if left.shape != right.shape:
-        raise ImageSizeMismatchError(
-            f"left is {left.shape[1]}x{left.shape[0]} but right is {right.shape[1]}x{right.shape[0]}; "
-            "a rectified pair has equal sizes"
-        )
+    validation.check_pair((left.shape[1], left.shape[0]), (right.shape[1], right.shape[0]))
     return left, right

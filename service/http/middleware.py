@@ -20,6 +20,7 @@ from fastapi.responses import JSONResponse
 from starlette.datastructures import Headers, MutableHeaders
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from service import validation
 from service.engine import Admission
 from service.errors import DrainingError, OverloadedError, PayloadTooLargeError, ServiceError
 from service.metrics import Metrics
@@ -92,18 +93,20 @@ class EdgeMiddleware:
         state = RequestState(request_id=request_id, started=started)
         scope[STATE_KEY] = state
         status = 500
-        over_limit = False
+        too_large: list[PayloadTooLargeError] = []
         replaced = False
         received = 0
 
         async def limited_receive() -> Message:
-            nonlocal received, over_limit
+            nonlocal received
             message = await receive()
             if message["type"] == "http.request":
                 received += len(message.get("body", b""))
-                if received > self.max_upload_bytes:
-                    over_limit = True
-                    raise PayloadTooLargeError(f"request body exceeds the limit of {self.max_upload_bytes} bytes")
+                try:
+                    validation.check_bytes("the request body", received, self.max_upload_bytes)
+                except PayloadTooLargeError as error:
+                    too_large.append(error)
+                    raise
             return message
 
         async def send_with_id(message: Message) -> None:
@@ -111,9 +114,9 @@ class EdgeMiddleware:
             if replaced:
                 return
             if message["type"] == "http.response.start":
-                if over_limit:  # whatever the app made of the aborted body, the answer is 413
+                if too_large:  # whatever the app made of the aborted body, the answer is 413
                     replaced = True
-                    error = PayloadTooLargeError(f"request body exceeds the limit of {self.max_upload_bytes} bytes")
+                    error = too_large[0]
                     state.error = error.code
                     status = error.http_status
                     await error_response(error, request_id)(scope, receive, send)
@@ -139,12 +142,12 @@ class EdgeMiddleware:
                 status = refused.http_status
                 await error_response(refused, request_id)(scope, receive, send)
             elif declared is not None and declared.isdigit() and int(declared) > self.max_upload_bytes:
-                error = PayloadTooLargeError(
-                    f"request body of {declared} bytes exceeds the limit of {self.max_upload_bytes} bytes"
-                )
-                state.error = error.code
-                status = error.http_status
-                await error_response(error, request_id)(scope, receive, send)
+                try:
+                    validation.check_bytes("the request body", int(declared), self.max_upload_bytes)
+                except PayloadTooLargeError as error:
+                    state.error = error.code
+                    status = error.http_status
+                    await error_response(error, request_id)(scope, receive, send)
             else:
                 await self.app(scope, limited_receive, send_with_id)
         finally:
