@@ -12,6 +12,7 @@ from PIL import Image
 
 from service.client.types import StereoResult
 from service.wire import encoders
+from service.wire.messages import ImageInput
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".pgm")
 #: ``NAME_left.png`` / ``NAME-right.jpg`` / ``NAME.left.ppm`` (case-insensitive).
@@ -67,7 +68,7 @@ def find_pairs(inputs: list[Path]) -> list[PairFiles]:
     raise ValueError("give two image files, two folders, or one folder of pairs (or --bag)")
 
 
-def rgb_of(data: bytes | np.ndarray) -> np.ndarray:
+def rgb_of(data: ImageInput) -> np.ndarray:
     """uint8 RGB of an encoded image or a raw array (for the preview)."""
     if isinstance(data, np.ndarray):
         array = data if data.ndim == 3 else data[:, :, None]
@@ -81,7 +82,7 @@ def rgb_of(data: bytes | np.ndarray) -> np.ndarray:
 
 
 def write_outputs(
-    out_dir: Path, name: str, result: StereoResult, left: bytes | np.ndarray | None, formats: tuple[str, ...]
+    out_dir: Path, name: str, result: StereoResult, left: ImageInput | None, formats: tuple[str, ...]
 ) -> list[Path]:
     """Write ``NAME_disparity.png`` (KITTI: uint16 round(d*256), 0 invalid), ``NAME.npz``
     (float32 disparity, uncertainty, depth; bool valid) and ``NAME_preview.png``."""

@@ -16,15 +16,10 @@ from typing import Any
 
 import grpc
 
-from service.client.messages import (
-    _metadata,
-    _serialize,
-    _stream_request,
-    request_bytes,
-    result_from_message,
-)
+from service.client.messages import message_dict, result_from_message, serialize, stream_request
 from service.client.tls import TlsConfig, client_certificate_error, handshake_error
 from service.client.types import Frame, StereoClientError, StereoResult
+from service.wire.messages import request_bytes
 from service.wire.stubs import SERVICE_NAME, pb
 
 DEFAULT_MAX_MESSAGE_BYTES = 64 * 1024 * 1024
@@ -159,15 +154,15 @@ def _bind(c: Any) -> tuple[Any, Any, Any, Any]:
     """The four RPCs of ``cfnet.v1.StereoDepthService`` on a sync or asyncio channel (same API)."""
     return (
         c.unary_unary(
-            _method("Predict"), request_serializer=_serialize,
+            _method("Predict"), request_serializer=serialize,
             response_deserializer=pb.PredictResponse.FromString,
         ),
         c.stream_unary(
-            _method("PredictSequence"), request_serializer=_serialize,
+            _method("PredictSequence"), request_serializer=serialize,
             response_deserializer=pb.PredictSequenceResponse.FromString,
         ),
         c.stream_stream(
-            _method("StreamPredict"), request_serializer=_serialize,
+            _method("StreamPredict"), request_serializer=serialize,
             response_deserializer=pb.StreamPredictResponse.FromString,
         ),
         c.unary_unary(
@@ -244,7 +239,7 @@ class AsyncStereoClient(_ChannelClient):
         """One pair; raises :class:`StereoClientError` with the call's status on failure."""
         try:
             response = await self._predict(
-                request_bytes(pb.PredictRequest, frame), timeout=timeout, metadata=_call_metadata(request_id)
+                request_bytes(pb.PredictRequest(), frame), timeout=timeout, metadata=_call_metadata(request_id)
             )
         except grpc.RpcError as exc:
             raise self._error(exc) from exc
@@ -257,7 +252,7 @@ class AsyncStereoClient(_ChannelClient):
 
         async def requests() -> AsyncIterator[Any]:
             async for frame in _aiter(frames):
-                yield request_bytes(pb.PredictSequenceRequest, frame)
+                yield request_bytes(pb.PredictSequenceRequest(), frame)
 
         try:
             response = await self._sequence(requests(), timeout=timeout)
@@ -272,7 +267,7 @@ class AsyncStereoClient(_ChannelClient):
 
         async def requests() -> AsyncIterator[Any]:
             async for frame in _aiter(frames):
-                yield _stream_request(frame)
+                yield stream_request(frame)
 
         call = self._stream(requests(), timeout=timeout)
         answered = False
@@ -316,7 +311,7 @@ class AsyncStereoClient(_ChannelClient):
             response = await self._model(pb.GetModelInfoRequest(), timeout=timeout)
         except grpc.RpcError as exc:
             raise self._error(exc) from exc
-        return _metadata(response)
+        return message_dict(response)
 
 
 class StereoClient(_ChannelClient):
@@ -337,14 +332,14 @@ class StereoClient(_ChannelClient):
     def predict(self, frame: Frame, *, timeout: float | None = None, request_id: str | None = None) -> StereoResult:
         try:
             response = self._predict(
-                request_bytes(pb.PredictRequest, frame), timeout=timeout, metadata=_call_metadata(request_id)
+                request_bytes(pb.PredictRequest(), frame), timeout=timeout, metadata=_call_metadata(request_id)
             )
         except grpc.RpcError as exc:
             raise self._error(exc) from exc
         return result_from_message(response.result)
 
     def predict_sequence(self, frames: Iterable[Frame], *, timeout: float | None = None) -> list[StereoResult]:
-        requests = (request_bytes(pb.PredictSequenceRequest, f) for f in frames)
+        requests = (request_bytes(pb.PredictSequenceRequest(), f) for f in frames)
         try:
             response = self._sequence(requests, timeout=timeout)
         except grpc.RpcError as exc:
@@ -352,7 +347,7 @@ class StereoClient(_ChannelClient):
         return [result_from_message(r) for r in response.results]
 
     def stream_predict(self, frames: Iterable[Frame], *, timeout: float | None = None) -> Iterator[StereoResult]:
-        requests = (_stream_request(f) for f in frames)
+        requests = (stream_request(f) for f in frames)
         call = self._stream(requests, timeout=timeout)
         try:
             for response in call:
@@ -367,7 +362,7 @@ class StereoClient(_ChannelClient):
             response = self._model(pb.GetModelInfoRequest(), timeout=timeout)
         except grpc.RpcError as exc:
             raise self._error(exc) from exc
-        return _metadata(response)
+        return message_dict(response)
 
 
 async def _aiter(frames: Iterable[Frame] | AsyncIterable[Frame]) -> AsyncIterator[Frame]:

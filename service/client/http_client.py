@@ -15,7 +15,8 @@ import httpx
 import numpy as np
 
 from service.client.tls import TlsConfig, client_certificate_error, ssl_exception_error
-from service.client.types import Frame, ImageInput, StereoClientError, StereoResult
+from service.client.types import Frame, StereoClientError, StereoResult
+from service.wire.messages import ImageInput
 
 
 def _file(image: ImageInput, name: str) -> tuple[str, bytes, str]:

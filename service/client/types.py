@@ -7,8 +7,7 @@ from typing import Any
 
 import numpy as np
 
-#: An input image: an encoded file (PNG, JPEG, PPM/PGM) or uint8 pixels (H, W) or (H, W, C).
-ImageInput = bytes | np.ndarray
+from service.wire.messages import ImageInput
 
 
 @dataclass

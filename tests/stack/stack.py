@@ -239,7 +239,8 @@ class Stack:
         image carries the server's dependencies only: the calls inside use bare grpc and urllib).
         """
         from service.client import Frame
-        from service.client.messages import frame_message, result_from_message
+        from service.client.messages import result_from_message
+        from service.wire.messages import frame_message
         from service.wire.stubs import pb
 
         frames = [Frame(left, right, frame_id=str(i)) for i in range(3)]

@@ -200,7 +200,7 @@ def test_unavailable_is_retried_with_the_request_replayed() -> None:
                 f"/{SERVICE_NAME}/Predict", request_serializer=pb.PredictRequest.SerializeToString,
                 response_deserializer=pb.PredictResponse.FromString,
             )  # fmt: skip
-            from service.client.messages import frame_message
+            from service.wire.messages import frame_message
 
             with pytest.raises(grpc.RpcError) as raw:
                 call(pb.PredictRequest(frame=frame_message(big_frame("c"))), timeout=60)

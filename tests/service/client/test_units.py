@@ -1,6 +1,7 @@
 """Client pieces without a server: TLS settings and their errors, certificate dates, how TLS
-library messages map to causes, the service config (balancing, retries), targets, how requests
-are encoded and answers read, and that the client package imports nothing of the server."""
+library messages map to causes, the service config (balancing, retries), targets, how answers
+are read (the requests' bytes are the wire's: tests/service/wire/test_messages.py), and that the
+client package imports nothing of the server."""
 
 from __future__ import annotations
 
@@ -14,9 +15,9 @@ import grpc
 import numpy as np
 import pytest
 
-from service.client import Frame, HttpStereoClient, StereoClient, TlsConfig, TlsConfigError
+from service.client import HttpStereoClient, StereoClient, TlsConfig, TlsConfigError
 from service.client.grpc_client import channel_options, service_config, target_host
-from service.client.messages import _serialize, frame_message, request_bytes, result_from_message
+from service.client.messages import result_from_message, serialize
 from service.client.tls import cause_of, certificate_validity
 from service.wire.stubs import pb
 from tests.conftest import require_system
@@ -189,43 +190,12 @@ def test_the_client_package_imports_nothing_of_the_server() -> None:
 # ----------------------------------------------------------------------------- requests and answers
 
 
-_IMAGES = {
-    "rgb": np.arange(5 * 7 * 3, dtype=np.uint8).reshape(5, 7, 3),
-    "gray": np.arange(4 * 6, dtype=np.uint8).reshape(4, 6),
-    "rgba": np.arange(64 * 96 * 4, dtype=np.uint32).astype(np.uint8).reshape(64, 96, 4),
-    "strided": np.arange(6 * 8 * 3, dtype=np.uint8).reshape(6, 8, 3)[:, ::2],
-    "empty": np.zeros((0, 4, 3), dtype=np.uint8),
-    "png": b"\x89PNG\r\n\x1a\n not decoded by the client",
-    "no_bytes": b"",
-}
-
-
-@pytest.mark.parametrize("left, right", [("rgb", "rgb"), ("gray", "png"), ("rgba", "strided"), ("empty", "no_bytes")])
-@pytest.mark.parametrize(
-    "extra", [{}, {"frame_id": "x" * 300, "focal_px": 500, "baseline_m": 0.1}, {"max_uncertainty": 0.0, "timeout_s": 2}]
-)
-@pytest.mark.parametrize("skip_stale", [False, True])
-def test_requests_are_the_bytes_protobuf_serialises(left: str, right: str, extra: dict, skip_stale: bool) -> None:
-    """request_bytes writes each image once into the request, and gives the very bytes protobuf
-    serialises for the message built the plain way (constructors, as the client did before)."""
-    frame = Frame(_IMAGES[left], _IMAGES[right], skip_stale=skip_stale, **extra)
-    policy = pb.SKIP_POLICY_SKIP_STALE if skip_stale else pb.SKIP_POLICY_NEVER
-    for cls, fields in ((pb.PredictRequest, {}), (pb.PredictSequenceRequest, {}),
-                        (pb.StreamPredictRequest, {"skip_policy": policy})):  # fmt: skip
-        plain = cls(frame=frame_message(frame), **fields)  # the copies the client used to make
-        in_place = cls(**fields)
-        frame_message(frame, in_place.frame)
-        assert in_place == plain
-        assert request_bytes(cls, frame, **fields) == plain.SerializeToString()
-        assert _serialize(plain) == plain.SerializeToString()
-
-
-def test_requests_refuse_what_the_service_would() -> None:
-    for bad, match in ((np.zeros((4, 4, 3), np.float32), "uint8"), (np.zeros((2, 2, 2, 2), np.uint8), "shape")):
-        with pytest.raises(ValueError, match=match):
-            request_bytes(pb.PredictRequest, Frame(bad, bad))
-        with pytest.raises(ValueError, match=match):
-            frame_message(Frame(bad, bad))
+def test_the_stubs_serializer_passes_request_bytes_through() -> None:
+    """The client hands the stubs the wire's request_bytes (tests/service/wire/test_messages.py
+    checks those bytes); a message is serialised as protobuf does."""
+    plain = pb.PredictRequest(frame=pb.StereoFrame(frame_id="x"))
+    assert serialize(plain) == plain.SerializeToString()
+    assert serialize(b"already serialised") == b"already serialised"
 
 
 def test_answers_are_views_of_their_maps() -> None:
