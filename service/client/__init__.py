@@ -14,17 +14,27 @@ imports neither torch nor the server (its install is ``pip install 'cfnet-servic
 from service.client.grpc_client import AsyncStereoClient, StereoClient
 from service.client.http_client import AsyncHttpStereoClient, HttpStereoClient
 from service.client.tls import TlsConfig
-from service.client.types import Frame, StereoClientError, StereoResult, StereoTlsError, TlsConfigError
+from service.client.types import (
+    Frame,
+    ResultMetadata,
+    StereoClientError,
+    StereoResult,
+    StereoTlsError,
+    Timings,
+    TlsConfigError,
+)
 
 __all__ = [
     "AsyncHttpStereoClient",
     "AsyncStereoClient",
     "Frame",
     "HttpStereoClient",
+    "ResultMetadata",
     "StereoClient",
     "StereoClientError",
     "StereoResult",
     "StereoTlsError",
+    "Timings",
     "TlsConfig",
     "TlsConfigError",
 ]

@@ -328,12 +328,12 @@ async def run(args: argparse.Namespace) -> Summary:
             if result.ok:
                 summary.ok += 1
                 summary.latencies_s.append(latency)
-                summary.batch_sizes.append(int(result.metadata.get("batch_size", 0)))
+                summary.batch_sizes.append(result.metadata.batch_size)
                 if args.out is not None:
                     await asyncio.to_thread(write_outputs, args.out, item.name, result, item.frame.left, args.formats)
                 if bag_writer is not None:
                     await loop.run_in_executor(bag_thread, bag_writer.write, item.bag_pair, result)
-                line = f"{item.name}: ok {latency * 1e3:.1f} ms (batch {result.metadata.get('batch_size', '?')})"
+                line = f"{item.name}: ok {latency * 1e3:.1f} ms (batch {result.metadata.batch_size})"
             elif result.status == "skipped":
                 summary.skipped += 1
                 line = f"{item.name}: skipped ({result.skip_reason})"

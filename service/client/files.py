@@ -99,7 +99,7 @@ def write_outputs(
         written.append(path)
     if "preview" in formats and left is not None:
         path = out_dir / f"{name}_preview.png"
-        weights = str(result.metadata.get("weights_id") or "") or None
+        weights = result.metadata.weights_id or None
         path.write_bytes(encoders.encode_preview(rgb_of(left), result.disparity, result.uncertainty, weights))
         written.append(path)
     return written

@@ -15,7 +15,7 @@ import httpx
 import numpy as np
 
 from service.client.tls import TlsConfig, client_certificate_error, ssl_exception_error
-from service.client.types import Frame, StereoClientError, StereoResult
+from service.client.types import Frame, ResultMetadata, StereoClientError, StereoResult, Timings
 from service.wire.messages import ImageInput
 
 
@@ -73,21 +73,6 @@ def _result(frame: Frame, response: httpx.Response, tls: TlsConfig | None) -> St
         raise _status_error(response, tls)
     with np.load(io.BytesIO(response.content)) as npz:
         arrays = {k: npz[k] for k in npz.files}
-    h = response.headers
-    metadata: dict[str, Any] = {
-        "request_id": h.get("x-request-id", ""),
-        "weights_id": h.get("x-cfnet-weights-id", ""),
-        "random_weights": h.get("x-cfnet-random-weights") == "true",
-        "device": h.get("x-cfnet-device", ""),
-        "batch_size": int(h.get("x-cfnet-batch-size", "0")),
-        "batch_id": int(h.get("x-cfnet-batch-id", "0")),
-        "timings": {
-            key: float(h.get(f"x-cfnet-{key.replace('_', '-')}", "0"))
-            for key in ("queue_wait_s", "inference_s", "ipc_s", "total_s")
-        },
-    }
-    width, _, height = h.get("x-cfnet-image-size", "0x0").partition("x")
-    metadata.update(width=int(width or 0), height=int(height or 0))
     return StereoResult(
         frame_id=frame.frame_id,
         index=0,
@@ -96,7 +81,29 @@ def _result(frame: Frame, response: httpx.Response, tls: TlsConfig | None) -> St
         uncertainty=arrays["uncertainty"],
         depth=arrays.get("depth"),
         valid=arrays.get("valid"),
-        metadata=metadata,
+        metadata=_metadata(response.headers),
+    )
+
+
+def _metadata(h: httpx.Headers) -> ResultMetadata:
+    """:class:`ResultMetadata` of an answer's ``X-CFNet-*`` headers (and its ``X-Request-ID``)."""
+    width, _, height = h.get("x-cfnet-image-size", "0x0").partition("x")
+    return ResultMetadata(
+        request_id=h.get("x-request-id", ""),
+        height=int(height or 0),
+        width=int(width or 0),
+        weights_id=h.get("x-cfnet-weights-id", ""),
+        random_weights=h.get("x-cfnet-random-weights") == "true",
+        device=h.get("x-cfnet-device", ""),
+        batch_size=int(h.get("x-cfnet-batch-size", "0")),
+        batch_id=int(h.get("x-cfnet-batch-id", "0")),
+        timings=Timings(
+            queue_wait_s=float(h.get("x-cfnet-queue-wait-s", "0")),
+            inference_s=float(h.get("x-cfnet-inference-s", "0")),
+            ipc_s=float(h.get("x-cfnet-ipc-s", "0")),
+            total_s=float(h.get("x-cfnet-total-s", "0")),
+        ),
+        warning=h.get("x-cfnet-warning", ""),
     )
 
 

@@ -9,7 +9,7 @@ from typing import Any
 import grpc
 from google.protobuf.message import Message
 
-from service.client.types import Frame, StereoResult
+from service.client.types import Frame, ResultMetadata, StereoResult, Timings
 from service.wire.messages import map_array, mask_array, request_bytes
 from service.wire.stubs import pb
 
@@ -49,6 +49,28 @@ def message_dict(message: Message) -> dict[str, Any]:
     return out
 
 
+def metadata_from_message(message: pb.ResultMetadata) -> ResultMetadata:
+    """:class:`ResultMetadata` of a ``pb.ResultMetadata``."""
+    t = message.timings
+    return ResultMetadata(
+        request_id=message.request_id,
+        height=int(message.height),
+        width=int(message.width),
+        weights_id=message.weights_id,
+        random_weights=bool(message.random_weights),
+        device=message.device,
+        batch_size=int(message.batch_size),
+        batch_id=int(message.batch_id),
+        timings=Timings(
+            queue_wait_s=float(t.queue_wait_s),
+            inference_s=float(t.inference_s),
+            ipc_s=float(t.ipc_s),
+            total_s=float(t.total_s),
+        ),
+        warning=message.warning,
+    )
+
+
 def result_from_message(message: pb.FrameResult) -> StereoResult:
     """:class:`StereoResult` of a ``pb.FrameResult`` (maps as read-only float32 views)."""
     result = StereoResult(
@@ -61,7 +83,7 @@ def result_from_message(message: pb.FrameResult) -> StereoResult:
             result.depth = map_array(message.depth)
         if message.HasField("valid"):
             result.valid = mask_array(message.valid)
-        result.metadata = message_dict(message.metadata)
+        result.metadata = metadata_from_message(message.metadata)
     elif message.status == pb.FRAME_STATUS_SKIPPED:
         result.skip_reason = message.skip_reason
     else:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 
@@ -25,6 +24,42 @@ class Frame:
     skip_stale: bool = False
 
 
+@dataclass(frozen=True)
+class Timings:
+    """Where a frame's time went on the service, s."""
+
+    queue_wait_s: float = 0.0
+    #: forward time of the whole batch the frame ran in
+    inference_s: float = 0.0
+    #: inter-process cost of that batch (shared-memory copies, pipe)
+    ipc_s: float = 0.0
+    #: from the service receiving the request to its answer
+    total_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class ResultMetadata:
+    """How the service answered a frame: gRPC's ``ResultMetadata``, or HTTP's ``X-CFNet-*`` headers.
+
+    Empty (the defaults) for a frame that was not answered with maps.
+    """
+
+    request_id: str = ""
+    #: the input's size, px
+    height: int = 0
+    width: int = 0
+    #: the weights that ran (a sha256 prefix of the checkpoint, or random-seedN) and whether they are random
+    weights_id: str = ""
+    random_weights: bool = False
+    device: str = ""
+    #: pairs in the batch the frame ran in, and that batch's id
+    batch_size: int = 0
+    batch_id: int = 0
+    timings: Timings = field(default_factory=Timings)
+    #: set when the service runs on random weights
+    warning: str = ""
+
+
 @dataclass
 class StereoResult:
     """The answer for one frame: maps when ``status == "ok"``, else why not."""
@@ -36,7 +71,7 @@ class StereoResult:
     uncertainty: np.ndarray | None = None
     depth: np.ndarray | None = None
     valid: np.ndarray | None = None
-    metadata: dict[str, Any] = field(default_factory=dict)
+    metadata: ResultMetadata = field(default_factory=ResultMetadata)
     #: gRPC status name (INVALID_ARGUMENT, ...) or HTTP status, with the machine-readable reason.
     error_code: str = ""
     error_reason: str = ""

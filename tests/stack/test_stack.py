@@ -145,7 +145,7 @@ def test_http_every_format_through_the_edge_equals_a_direct_call(stack: Stack) -
         expected = _arrays(direct["http_npz"])
         np.testing.assert_array_equal(result.disparity, expected["disparity"])
         np.testing.assert_array_equal(result.uncertainty, expected["uncertainty"])  # type: ignore[arg-type]
-        assert result.metadata["weights_id"] == shipped_weights_id()
+        assert result.metadata.weights_id == shipped_weights_id()
         files = {"left": ("left.png", left, "image/png"), "right": ("right.png", right, "image/png")}
         for fmt in formats:
             response = client.client.post("/disparity", files=files, data={"format": fmt})

@@ -211,6 +211,30 @@ def test_answers_are_views_of_their_maps() -> None:
         result_from_message(message)
 
 
+def test_both_transports_give_the_robot_the_same_metadata() -> None:
+    """The server's metadata of one answer, as gRPC's message and as HTTP's headers, reads back
+    into one typed ResultMetadata on the robot's side."""
+    import httpx
+
+    from service.client.http_client import _metadata as http_metadata
+    from service.client.messages import metadata_from_message
+    from service.engine import ResultMetadata as ServerMetadata
+    from service.engine.results import Timings as ServerTimings
+    from service.grpc.builders import metadata_message
+    from service.http.encoding import metadata_headers
+
+    meta = ServerMetadata(
+        request_id="robot-7.42", height=480, width=640, weights_id="ee5e8f628fc3", random_weights=True,
+        device="cuda:0", batch_size=3, batch_id=17, warning="RANDOM WEIGHTS",
+        timings=ServerTimings(queue_wait_s=0.0125, inference_s=0.5, ipc_s=0.00125, total_s=0.625),
+    )  # fmt: skip
+    over_grpc = metadata_from_message(metadata_message(meta))
+    over_http = http_metadata(httpx.Headers({**metadata_headers(meta), "X-Request-ID": meta.request_id}))
+    assert over_grpc == over_http
+    assert (over_grpc.batch_size, over_grpc.weights_id, over_grpc.timings.total_s) == (3, "ee5e8f628fc3", 0.625)
+    assert over_grpc.warning == "RANDOM WEIGHTS" and over_grpc.random_weights and over_grpc.device == "cuda:0"
+
+
 # ----------------------------------------------------------------------------- grpc.aio's lost stream status
 
 

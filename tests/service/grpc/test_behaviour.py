@@ -61,8 +61,8 @@ async def test_stream_answers_every_frame_in_order_in_batches(server: ServicePro
     assert [r.index for r in results] == list(range(8))
     for i, r in enumerate(results, start=1):
         check_maps(r, i)
-    assert max(r.metadata["batch_size"] for r in results) > 1
-    assert all(r.metadata["request_id"].endswith(f":{r.index}") for r in results)
+    assert max(r.metadata.batch_size for r in results) > 1
+    assert all(r.metadata.request_id.endswith(f":{r.index}") for r in results)
 
 
 async def wait_ran(server: ServiceProcess, markers: set[int], timeout: float = 120.0) -> None:
@@ -92,8 +92,8 @@ async def test_sequence_batches_as_frames_arrive(server: ServiceProcess) -> None
     assert [r.frame_id for r in results] == [f"f{i}" for i in range(10, 17)]
     for i, r in enumerate(results, start=10):
         check_maps(r, i)
-    assert max(r.metadata["batch_size"] for r in results) > 1
-    assert results[-1].metadata["batch_size"] == 1  # the last frame alone, not 7 at the end
+    assert max(r.metadata.batch_size for r in results) > 1
+    assert results[-1].metadata.batch_size == 1  # the last frame alone, not 7 at the end
 
 
 async def test_a_bad_frame_is_answered_and_the_stream_goes_on(server: ServiceProcess) -> None:

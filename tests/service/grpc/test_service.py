@@ -44,15 +44,15 @@ def test_predict_is_bit_equal_to_the_predictor_and_to_http(server: ServiceProces
         )
         raw = client.predict(Frame(left, right, frame_id="raw"))
     reference = predictor.predict(left, right)
-    assert result.ok and result.frame_id == "p1" and result.metadata["batch_size"] == 1
+    assert result.ok and result.frame_id == "p1" and result.metadata.batch_size == 1
     assert result.disparity is not None and result.uncertainty is not None and result.depth is not None
     assert result.disparity.tobytes() == np.ascontiguousarray(reference.disparity, "<f4").tobytes()
     assert result.uncertainty.tobytes() == np.ascontiguousarray(reference.uncertainty, "<f4").tobytes()
     assert raw.disparity is not None and raw.disparity.tobytes() == result.disparity.tobytes()
     meta = result.metadata
-    assert meta["request_id"] == "grpc-test-1" and meta["weights_id"] == predictor.weights_id == "random-seed0"
-    assert meta["random_weights"] is True and "RANDOM" in meta["warning"]
-    assert (meta["height"], meta["width"]) == (64, 128) and meta["timings"]["inference_s"] > 0
+    assert meta.request_id == "grpc-test-1" and meta.weights_id == predictor.weights_id == "random-seed0"
+    assert meta.random_weights is True and "RANDOM" in meta.warning
+    assert (meta.height, meta.width) == (64, 128) and meta.timings.inference_s > 0
     positive = result.disparity > 0
     np.testing.assert_allclose(result.depth[positive], np.float32(720.0 * 0.54) / result.disparity[positive], rtol=1e-6)
     http = server.client.post("/disparity", files=files, data={"focal_px": "720", "baseline_m": "0.54"})
@@ -69,7 +69,7 @@ def test_sequence_batches_and_matches_the_predictor(server: ServiceProcess, pred
     with StereoClient(server.grpc_target, plaintext=True) as client:
         results = client.predict_sequence(frames)
     assert [r.frame_id for r in results] == ["0", "1", "2", "3"] and all(r.ok for r in results)
-    assert max(r.metadata["batch_size"] for r in results) > 1
+    assert max(r.metadata.batch_size for r in results) > 1
     for i, r in enumerate(results):
         assert r.disparity is not None and r.valid is not None and r.uncertainty is not None
         assert np.array_equal(r.valid, r.uncertainty <= 2.0)
