@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Any
 
 import grpc
 
@@ -29,7 +28,7 @@ def status_code(error: ServiceError) -> grpc.StatusCode:
     return grpc.StatusCode[error.grpc_code]
 
 
-def error_result(frame_id: str, index: int, error: ServiceError) -> Any:
+def error_result(frame_id: str, index: int, error: ServiceError) -> pb.FrameResult:
     """``pb.FrameResult`` of a frame that failed: status, reason, message, retry hint (s)."""
     retry = error.retry_after_s if isinstance(error, OverloadedError) else None
     return pb.FrameResult(
@@ -45,12 +44,12 @@ def error_result(frame_id: str, index: int, error: ServiceError) -> Any:
     )
 
 
-def skipped_result(frame_id: str, index: int, reason: str) -> Any:
+def skipped_result(frame_id: str, index: int, reason: str) -> pb.FrameResult:
     """``pb.FrameResult`` of a stale frame skipped in its stream."""
     return pb.FrameResult(frame_id=frame_id, index=index, status=pb.FRAME_STATUS_SKIPPED, skip_reason=reason)
 
 
-def metadata_message(meta: ResultMetadata) -> Any:
+def metadata_message(meta: ResultMetadata) -> pb.ResultMetadata:
     """``pb.ResultMetadata`` of the metadata both transports send."""
     t = meta.timings
     return pb.ResultMetadata(
@@ -69,7 +68,7 @@ def metadata_message(meta: ResultMetadata) -> Any:
 
 def frame_result(
     result: EngineResult, frame_id: str, index: int, request_id: str, height: int, width: int, received_at: float
-) -> Any:
+) -> pb.FrameResult:
     """``pb.FrameResult`` of an engine result (copies the maps: run it in the pool).
 
     ``received_at`` is the frame's arrival (``time.monotonic()``): the total time runs until the
@@ -93,7 +92,7 @@ def frame_result(
     return message
 
 
-def model_info_message(info: ModelInfo, settings: Settings) -> Any:
+def model_info_message(info: ModelInfo, settings: Settings) -> pb.GetModelInfoResponse:
     """``pb.GetModelInfoResponse`` of the ``GET /v1/model`` document, plus the gRPC limits."""
     return pb.GetModelInfoResponse(
         architecture=info.architecture,

@@ -16,7 +16,7 @@ import math
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass
-from typing import Any, NoReturn
+from typing import NoReturn, TypeVar
 
 import grpc
 
@@ -32,8 +32,9 @@ access_logger = logging.getLogger("service.access")
 
 TRANSPORT = "grpc"
 
-UnaryBody = Callable[[Any, grpc.aio.ServicerContext, "Call"], Awaitable[bytes]]
-StreamBody = Callable[[Any, grpc.aio.ServicerContext, "Call"], AsyncIterator[bytes]]
+#: What a handler gets: the request's bytes (unary requests) or their stream (client streaming);
+#: the handlers parse the bytes themselves (no deserializer is registered).
+Request = TypeVar("Request", bytes, AsyncIterator[bytes])
 
 
 @dataclass
@@ -138,10 +139,12 @@ class CallEdge:
         finally:
             self.close(call, status)
 
-    def unary(self, method: str, body: UnaryBody) -> Callable[[Any, grpc.aio.ServicerContext], Awaitable[bytes]]:
+    def unary(
+        self, method: str, body: Callable[[Request, grpc.aio.ServicerContext, Call], Awaitable[bytes]]
+    ) -> Callable[[Request, grpc.aio.ServicerContext], Awaitable[bytes]]:
         """The handler of a unary-response method (``Predict``, ``PredictSequence``, ``GetModelInfo``)."""
 
-        async def behavior(request: Any, context: grpc.aio.ServicerContext) -> bytes:
+        async def behavior(request: Request, context: grpc.aio.ServicerContext) -> bytes:
             async with self.scope(method, context) as call:
                 response = await body(request, context, call)
                 # Headers go out with the answer, not before the work: a proxy that has relayed no
@@ -155,11 +158,13 @@ class CallEdge:
         return behavior
 
     def streaming(
-        self, method: str, body: StreamBody
-    ) -> Callable[[Any, grpc.aio.ServicerContext], AsyncIterator[bytes]]:
+        self,
+        method: str,
+        body: Callable[[AsyncIterator[bytes], grpc.aio.ServicerContext, Call], AsyncIterator[bytes]],
+    ) -> Callable[[AsyncIterator[bytes], grpc.aio.ServicerContext], AsyncIterator[bytes]]:
         """The handler of a response-streaming method (``StreamPredict``)."""
 
-        async def behavior(requests: Any, context: grpc.aio.ServicerContext) -> AsyncIterator[bytes]:
+        async def behavior(requests: AsyncIterator[bytes], context: grpc.aio.ServicerContext) -> AsyncIterator[bytes]:
             async with self.scope(method, context) as call:
                 headers_sent = False
                 async for response in body(requests, context, call):

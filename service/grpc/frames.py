@@ -12,9 +12,10 @@ import logging
 import time
 from collections.abc import Callable
 from concurrent.futures import Executor
-from typing import Any
+from functools import partial
+from typing import TypeVar
 
-from google.protobuf.message import DecodeError
+from google.protobuf.message import DecodeError, Message
 
 from service.engine import ListenableEngine
 from service.errors import DeadlineExceededError, InvalidParameterError, ServiceError
@@ -24,8 +25,12 @@ from service.grpc.images import decode_frame_images
 from service.metrics import Metrics
 from service.options import InferenceOptions, resolve_deadline
 from service.settings import Settings
+from service.wire.stubs import pb
 
 access_logger = logging.getLogger("service.access")
+
+T = TypeVar("T")
+M = TypeVar("M", bound=Message)
 
 
 class FrameRunner:
@@ -37,40 +42,46 @@ class FrameRunner:
         self.settings = settings
         self._pool = pool
 
-    async def in_pool(self, fn: Callable[..., Any], *args: Any) -> Any:
-        return await asyncio.get_running_loop().run_in_executor(self._pool, fn, *args)
+    async def in_pool(self, fn: Callable[[], T]) -> T:
+        """``fn()`` in the front-end's thread pool (CPU work off the event loop)."""
+        return await asyncio.get_running_loop().run_in_executor(self._pool, fn)
 
-    async def parse(self, message_type: Any, data: Any) -> Any:
+    async def parse(self, message_type: type[M], data: object) -> M:
         """``message_type`` parsed from the call's bytes; INVALID_ARGUMENT when they are not one."""
         if not isinstance(data, bytes | bytearray | memoryview):
             raise InvalidParameterError(f"expected the bytes of a {message_type.DESCRIPTOR.full_name}")
         try:
-            return await self.in_pool(message_type.FromString, bytes(data))
+            message: M = await self.in_pool(partial(message_type.FromString, bytes(data)))
+            return message
         except (DecodeError, ValueError) as exc:
             raise InvalidParameterError(
                 f"the message ({len(data)} bytes) does not parse as {message_type.DESCRIPTOR.full_name}: {exc}"
             ) from None
 
-    def _options(self, frame: Any, received_at: float, call: Call) -> tuple[InferenceOptions, float]:
-        def opt(name: str) -> float | None:
-            return float(getattr(frame, name)) if frame.HasField(name) else None
-
-        options = InferenceOptions.create(opt("focal_px"), opt("baseline_m"), opt("max_uncertainty"))
-        deadline = resolve_deadline(opt("timeout_s"), self.settings, now=received_at)
+    def _options(self, frame: pb.StereoFrame, received_at: float, call: Call) -> tuple[InferenceOptions, float]:
+        options = InferenceOptions.create(
+            frame.focal_px if frame.HasField("focal_px") else None,
+            frame.baseline_m if frame.HasField("baseline_m") else None,
+            frame.max_uncertainty if frame.HasField("max_uncertainty") else None,
+        )
+        timeout_s = frame.timeout_s if frame.HasField("timeout_s") else None
+        deadline = resolve_deadline(timeout_s, self.settings, now=received_at)
         if call.deadline is not None:
             deadline = min(deadline, call.deadline)
         return options, deadline
 
-    async def run(self, call: Call, frame: Any, index: int, received_at: float) -> Any:
+    async def run(self, call: Call, frame: pb.StereoFrame, index: int, received_at: float) -> pb.FrameResult:
         """The ``pb.FrameResult`` of one frame; raises :class:`ServiceError`."""
         request_id = call.request_id if call.method == "Predict" else f"{call.request_id}:{index}"
-        fields: dict[str, Any] = {"request_id": request_id, "frame": index}
+        fields: dict[str, object] = {"request_id": request_id, "frame": index}
         status = "UNKNOWN"
         self.metrics.in_flight.inc()
         try:
             options, deadline = self._options(frame, received_at, call)
             s = self.settings
-            left, right = await self.in_pool(decode_frame_images, frame, s.max_image_pixels, s.max_upload_bytes)
+            left, right = await self.in_pool(
+                partial(decode_frame_images, frame, s.max_image_pixels, s.max_upload_bytes)
+            )
             height, width = int(left.shape[0]), int(left.shape[1])
             fields.update(height=height, width=width)
             if time.monotonic() >= deadline:
@@ -84,7 +95,7 @@ class FrameRunner:
                 ipc_s=round(result.ipc_s, 5),
             )
             message = await self.in_pool(
-                frame_result, result, str(frame.frame_id), index, request_id, height, width, received_at
+                partial(frame_result, result, frame.frame_id, index, request_id, height, width, received_at)
             )
             status = "OK"
             return message
@@ -107,7 +118,9 @@ class FrameRunner:
                 extra={**fields, "status": status, "total_s": round(elapsed, 4)},
             )
 
-    async def answer(self, call: Call, frame: Any, frame_id: str, index: int, received_at: float) -> Any:
+    async def answer(
+        self, call: Call, frame: pb.StereoFrame, frame_id: str, index: int, received_at: float
+    ) -> pb.FrameResult:
         """The result of a stream's frame, its :class:`ServiceError` turned into an error result."""
         try:
             return await self.run(call, frame, index, received_at)

@@ -8,17 +8,16 @@ use are the wire's (:mod:`service.wire.messages`).
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 
 from service import uploads, validation
 from service.errors import InvalidParameterError
+from service.wire.stubs import pb
 
 _RAW_CHANNELS = (1, 3, 4)
 
 
-def _raw_to_rgb(raw: Any, name: str, max_pixels: int) -> np.ndarray:
+def _raw_to_rgb(raw: pb.RawImage, name: str, max_pixels: int) -> np.ndarray:
     height, width, channels = int(raw.height), int(raw.width), int(raw.channels)
     if channels not in _RAW_CHANNELS:
         raise InvalidParameterError(f"{name}.raw.channels must be 1, 3 or 4, got {channels}")
@@ -37,7 +36,7 @@ def _raw_to_rgb(raw: Any, name: str, max_pixels: int) -> np.ndarray:
     return np.ascontiguousarray(pixels[:, :, :3])
 
 
-def _kind(image: Any, name: str) -> str:
+def _kind(image: pb.Image, name: str) -> str:
     kind = image.WhichOneof("data")
     if kind is None:
         raise InvalidParameterError(f"{name} has neither encoded nor raw data")
@@ -46,7 +45,9 @@ def _kind(image: Any, name: str) -> str:
     return str(kind)
 
 
-def decode_frame_images(frame: Any, max_pixels: int, max_encoded_bytes: int) -> tuple[np.ndarray, np.ndarray]:
+def decode_frame_images(
+    frame: pb.StereoFrame, max_pixels: int, max_encoded_bytes: int
+) -> tuple[np.ndarray, np.ndarray]:
     """The pair of a ``pb.StereoFrame`` as ``H x W x 3`` uint8 RGB (CPU-bound: run in a thread).
 
     Raises the engine's errors: :class:`InvalidParameterError` (missing images, bad raw shape),

@@ -37,7 +37,7 @@ from service.grpc.admission import AdmitOnArrival
 from service.grpc.builders import CODE_NAMES, error_result, model_info_message
 from service.grpc.edge import TRANSPORT, Call, CallEdge
 from service.grpc.frames import FrameRunner
-from service.grpc.stream import FrameStream
+from service.grpc.stream import FrameStream, StreamRequest
 from service.metrics import Metrics
 from service.settings import Settings
 from service.wire.stubs import SERVICE_NAME, pb
@@ -210,12 +210,12 @@ class GrpcFrontEnd:
 
     # ------------------------------------------------------------------ methods
 
-    def _frame_stream(self, call: Call, request_type: Any, hold_results: bool) -> FrameStream:
+    def _frame_stream(self, call: Call, request_type: type[StreamRequest], hold_results: bool) -> FrameStream:
         return FrameStream(
             self._frames, self.metrics, self.settings.grpc_stream_window, self._drain, call, request_type, hold_results
         )
 
-    async def _predict(self, data: Any, context: grpc.aio.ServicerContext, call: Call) -> bytes:
+    async def _predict(self, data: bytes, context: grpc.aio.ServicerContext, call: Call) -> bytes:
         request = await self._frames.parse(pb.PredictRequest, data)
         if not request.HasField("frame"):
             raise InvalidParameterError("PredictRequest.frame is missing")
@@ -223,16 +223,18 @@ class GrpcFrontEnd:
         result = await self._frames.run(call, request.frame, 0, call.started)
         return bytes(await self._frames.in_pool(pb.PredictResponse(result=result).SerializeToString))
 
-    async def _model_info(self, data: Any, context: grpc.aio.ServicerContext, call: Call) -> bytes:
+    async def _model_info(self, data: bytes, context: grpc.aio.ServicerContext, call: Call) -> bytes:
         await self._frames.parse(pb.GetModelInfoRequest, data)
         message = model_info_message(self.engine.model_info(), self.settings)
         return bytes(message.SerializeToString())
 
-    async def _predict_sequence(self, requests: Any, context: grpc.aio.ServicerContext, call: Call) -> bytes:
+    async def _predict_sequence(
+        self, requests: AsyncIterator[bytes], context: grpc.aio.ServicerContext, call: Call
+    ) -> bytes:
         stream = self._frame_stream(call, pb.PredictSequenceRequest, hold_results=True)
         budget = self.settings.grpc_max_message_bytes - _RESPONSE_SLACK_BYTES
         size = 0
-        results = []
+        results: list[pb.FrameResult] = []
         async with stream.running(requests):
             async for slot, result in stream.results():
                 item = result.ByteSize() + 8
@@ -252,7 +254,9 @@ class GrpcFrontEnd:
                 results.append(result)
         return bytes(await self._frames.in_pool(pb.PredictSequenceResponse(results=results).SerializeToString))
 
-    async def _stream(self, requests: Any, context: grpc.aio.ServicerContext, call: Call) -> AsyncIterator[bytes]:
+    async def _stream(
+        self, requests: AsyncIterator[bytes], context: grpc.aio.ServicerContext, call: Call
+    ) -> AsyncIterator[bytes]:
         stream = self._frame_stream(call, pb.StreamPredictRequest, hold_results=False)
         async with stream.running(requests):
             async for _slot, result in stream.results():
@@ -263,7 +267,7 @@ class GrpcFrontEnd:
                 f"the server is draining: answered the {call.frames} frame(s) received; reconnect to continue"
             )
 
-    def _count_frame(self, call: Call, result: Any) -> None:
+    def _count_frame(self, call: Call, result: pb.FrameResult) -> None:
         if result.status == pb.FRAME_STATUS_OK:
             status = "OK"
         elif result.status == pb.FRAME_STATUS_SKIPPED:

@@ -19,7 +19,6 @@ import time
 from collections import deque
 from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
-from typing import Any
 
 from service.errors import InvalidParameterError, ServiceError
 from service.grpc.builders import error_result, skipped_result
@@ -31,19 +30,28 @@ from service.wire.stubs import pb
 logger = logging.getLogger(__name__)
 
 
+#: The requests of a streaming call (each carries one frame).
+StreamRequest = pb.PredictSequenceRequest | pb.StreamPredictRequest
+
+
 @dataclass(eq=False)
 class Slot:
     """One frame of a streaming call, from its arrival to its answer."""
 
     index: int
     received_at: float
-    frame: Any | None  # pb.StereoFrame; None when the message did not parse
+    #: "" when the message did not parse
+    frame_id: str
     skippable: bool
-    answer: asyncio.Future[Any] = field(default_factory=lambda: asyncio.get_running_loop().create_future())
+    answer: asyncio.Future[pb.FrameResult] = field(default_factory=lambda: asyncio.get_running_loop().create_future())
 
-    @property
-    def frame_id(self) -> str:
-        return "" if self.frame is None else str(self.frame.frame_id)
+
+@dataclass(eq=False)
+class _Waiting:
+    """A frame that parsed, waiting for room in the window."""
+
+    slot: Slot
+    frame: pb.StereoFrame
 
 
 class FrameStream:
@@ -60,7 +68,7 @@ class FrameStream:
         window: int,
         drain: asyncio.Event,
         call: Call,
-        request_type: Any,
+        request_type: type[StreamRequest],
         hold_results: bool,
     ) -> None:
         self.frames = frames
@@ -71,7 +79,7 @@ class FrameStream:
         self.window = window
         #: PredictSequence holds every result until the end; StreamPredict bounds unsent ones.
         self.max_unanswered = None if hold_results else 4 * self.window
-        self.pending: deque[Slot] = deque()
+        self.pending: deque[_Waiting] = deque()
         self.in_flight = 0
         self.unanswered = 0
         self.order: asyncio.Queue[Slot | None] = asyncio.Queue()
@@ -82,7 +90,7 @@ class FrameStream:
         self._indices = itertools.count()
 
     @contextlib.asynccontextmanager
-    async def running(self, requests: Any) -> AsyncIterator[None]:
+    async def running(self, requests: AsyncIterator[bytes]) -> AsyncIterator[None]:
         reader = asyncio.ensure_future(self._read(requests))
         watcher = asyncio.ensure_future(self._watch_drain(reader)) if self.max_unanswered is not None else None
         try:
@@ -110,7 +118,7 @@ class FrameStream:
         else:
             self.room.clear()
 
-    async def _read(self, requests: Any) -> None:
+    async def _read(self, requests: AsyncIterator[bytes]) -> None:
         try:
             async for data in requests:
                 received_at = time.monotonic()
@@ -118,22 +126,10 @@ class FrameStream:
                 self.call.frames = index + 1
                 try:
                     message = await self.frames.parse(self.request_type, data)
-                    error: ServiceError | None = None
-                    if not message.HasField("frame"):
-                        error = InvalidParameterError(f"{self.request_type.DESCRIPTOR.name}.frame is missing")
-                except ServiceError as exc:
-                    message, error = None, exc
-                frame = None if message is None else message.frame
-                skippable = getattr(message, "skip_policy", 0) == pb.SKIP_POLICY_SKIP_STALE
-                slot = Slot(index=index, received_at=received_at, frame=frame, skippable=skippable)
-                self.unanswered += 1
-                self.order.put_nowait(slot)
-                if error is not None:
-                    slot.answer.set_result(error_result(slot.frame_id, index, error))
+                except ServiceError as error:
+                    self._refuse(Slot(index=index, received_at=received_at, frame_id="", skippable=False), error)
                 else:
-                    self._skip_stale(slot)
-                    self.pending.append(slot)
-                    self._pump()
+                    self._take(index, received_at, message)
                 self._update_room()
                 await self.room.wait()
         except asyncio.CancelledError:
@@ -144,9 +140,31 @@ class FrameStream:
         finally:
             self.order.put_nowait(None)
 
+    def _take(self, index: int, received_at: float, message: StreamRequest) -> None:
+        """A parsed frame: into the window, or answered at once when it has no frame."""
+        skippable = isinstance(message, pb.StreamPredictRequest) and message.skip_policy == pb.SKIP_POLICY_SKIP_STALE
+        slot = Slot(index=index, received_at=received_at, frame_id=message.frame.frame_id, skippable=skippable)
+        if not message.HasField("frame"):
+            self._refuse(slot, InvalidParameterError(f"{self.request_type.DESCRIPTOR.name}.frame is missing"))
+            return
+        self._enter(slot)
+        self._skip_stale(slot)
+        self.pending.append(_Waiting(slot, message.frame))
+        self._pump()
+
+    def _refuse(self, slot: Slot, error: ServiceError) -> None:
+        """A frame answered with its error at once, in its place in the order."""
+        self._enter(slot)
+        slot.answer.set_result(error_result(slot.frame_id, slot.index, error))
+
+    def _enter(self, slot: Slot) -> None:
+        self.unanswered += 1
+        self.order.put_nowait(slot)
+
     def _skip_stale(self, newer: Slot) -> None:
-        kept: deque[Slot] = deque()
-        for slot in self.pending:
+        kept: deque[_Waiting] = deque()
+        for waiting in self.pending:
+            slot = waiting.slot
             if slot.skippable:
                 reason = (
                     f"stale: frame {newer.index} ({newer.frame_id!r}) arrived while this frame waited for room "
@@ -155,21 +173,21 @@ class FrameStream:
                 slot.answer.set_result(skipped_result(slot.frame_id, slot.index, reason))
                 self.metrics.skipped_frames.labels(TRANSPORT, self.call.method, "stale").inc()
             else:
-                kept.append(slot)
+                kept.append(waiting)
         self.pending = kept
 
     def _pump(self) -> None:
         while self.pending and self.in_flight < self.window:
-            slot = self.pending.popleft()
+            waiting = self.pending.popleft()
             self.in_flight += 1
-            task = asyncio.ensure_future(self._run(slot))
+            task = asyncio.ensure_future(self._run(waiting.slot, waiting.frame))
             self.tasks.add(task)
             task.add_done_callback(self.tasks.discard)
         self._update_room()
 
-    async def _run(self, slot: Slot) -> None:
+    async def _run(self, slot: Slot, frame: pb.StereoFrame) -> None:
         try:
-            result = await self.frames.answer(self.call, slot.frame, slot.frame_id, slot.index, slot.received_at)
+            result = await self.frames.answer(self.call, frame, slot.frame_id, slot.index, slot.received_at)
             if not slot.answer.done():
                 slot.answer.set_result(result)
         except asyncio.CancelledError:
@@ -186,7 +204,7 @@ class FrameStream:
             self.in_flight -= 1
             self._pump()
 
-    async def results(self) -> AsyncIterator[tuple[Slot, Any]]:
+    async def results(self) -> AsyncIterator[tuple[Slot, pb.FrameResult]]:
         """Every frame's result, in arrival order."""
         while True:
             slot = await self.order.get()
