@@ -11,7 +11,7 @@ from service.engine.admission import Admission, Phase
 from service.engine.engine import Engine
 from service.engine.model_info import RANDOM_WEIGHTS_WARNING, ModelInfo
 from service.engine.protocol import InferenceEngine, ListenableEngine
-from service.engine.results import EngineResult, ResultMetadata
+from service.engine.results import EngineResult, ResultMetadata, RunFields
 
 __all__ = [
     "RANDOM_WEIGHTS_WARNING",
@@ -23,4 +23,5 @@ __all__ = [
     "ModelInfo",
     "Phase",
     "ResultMetadata",
+    "RunFields",
 ]

@@ -10,11 +10,21 @@ are all made from it, so they cannot disagree.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TypedDict
 
 import numpy as np
 from pydantic import BaseModel, Field
 
 from service.engine.model_info import RANDOM_WEIGHTS_WARNING
+
+
+class RunFields(TypedDict):
+    """How a pair ran, as both transports' access-log lines carry it (seconds, rounded)."""
+
+    batch_size: int
+    queue_wait_s: float
+    inference_s: float
+    ipc_s: float
 
 
 @dataclass(frozen=True)
@@ -34,6 +44,15 @@ class EngineResult:
     random_weights: bool
     device: str
     worker_index: int
+
+    def log_fields(self) -> RunFields:
+        """The batch and timings of this answer for an access-log line."""
+        return RunFields(
+            batch_size=self.batch_size,
+            queue_wait_s=round(self.queue_wait_s, 4),
+            inference_s=round(self.inference_s, 4),
+            ipc_s=round(self.ipc_s, 5),
+        )
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The maps that are set, by name: disparity, uncertainty (+ depth, valid)."""

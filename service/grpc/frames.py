@@ -88,12 +88,7 @@ class FrameRunner:
                 self.metrics.deadline_expired.inc()
                 raise DeadlineExceededError("the deadline passed while the frame waited in its stream or decoded")
             result = await self.engine.infer(left, right, options, deadline, request_id, call.admission)
-            fields.update(
-                batch_size=result.batch_size,
-                queue_wait_s=round(result.queue_wait_s, 4),
-                inference_s=round(result.inference_s, 4),
-                ipc_s=round(result.ipc_s, 5),
-            )
+            fields.update(result.log_fields())
             message = await self.in_pool(
                 partial(frame_result, result, frame.frame_id, index, request_id, height, width, received_at)
             )

@@ -110,24 +110,19 @@ async def disparity(
     deadline = resolve_deadline(timeout_s, settings, now=state.started)
     loop = asyncio.get_running_loop()
     left_bytes, right_bytes = await left.read(), await right.read()
-    state.fields["bytes"] = len(left_bytes) + len(right_bytes)
+    state.upload_bytes = len(left_bytes) + len(right_bytes)
     left_img, right_img = await loop.run_in_executor(
         pool, uploads.decode_pair, left_bytes, right_bytes, settings.max_image_pixels
     )
     height, width = int(left_img.shape[0]), int(left_img.shape[1])
-    state.fields.update(height=height, width=width, format=output_format)
+    state.height, state.width, state.output_format = height, width, output_format
     result = await _unless_disconnected(
         request, engine.infer(left_img, right_img, options, deadline, state.request_id, state.admission)
     )
     if result is None:
         state.error = "client_disconnected"
         return Response(status_code=499)
-    state.fields.update(
-        batch_size=result.batch_size,
-        queue_wait_s=round(result.queue_wait_s, 4),
-        inference_s=round(result.inference_s, 4),
-        ipc_s=round(result.ipc_s, 5),
-    )
+    state.run = result.log_fields()
     meta = ResultMetadata.of(
         result, request_id=state.request_id, height=height, width=width, total_s=time.monotonic() - state.started
     )
