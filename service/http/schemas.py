@@ -48,17 +48,21 @@ def _error_descriptions() -> dict[int, str]:
 
 ERROR_DESCRIPTIONS = _error_descriptions()
 
+#: Every header of an answer (service.http.encoding.metadata_headers, and the edge's X-Request-ID).
 META_HEADERS: dict[str, dict[str, Any]] = {
     "X-Request-ID": {"description": "the request's X-Request-ID, or one made for it"},
     "X-CFNet-Image-Size": {"description": "input size, WIDTHxHEIGHT"},
     "X-CFNet-Weights-Id": {"description": "weights id (sha256 prefix of the checkpoint, or random-seedN)"},
     "X-CFNet-Random-Weights": {"description": "true when the service runs on random weights"},
+    "X-CFNet-Device": {"description": "the device that ran the pair (cpu, cuda:N)"},
     "X-CFNet-Batch-Size": {"description": "pairs in the batch this request ran in"},
     "X-CFNet-Batch-Id": {"description": "id of that batch"},
     "X-CFNet-Queue-Wait-S": {"description": "seconds spent queued"},
     "X-CFNet-Inference-S": {"description": "forward seconds of the batch"},
     "X-CFNet-IPC-S": {"description": "inter-process seconds of the batch"},
     "X-CFNet-Total-S": {"description": "seconds from request to response"},
+    "X-CFNet-Warning": {"description": "sent only on random weights: the outputs are meaningless"},
+    "Server-Timing": {"description": "queue, infer and total durations in ms (the W3C Server-Timing format)"},
 }
 
 

@@ -13,7 +13,7 @@ from service.errors import ALL_ERRORS, OverloadedError
 from service.http import create_app
 from service.metrics import Metrics
 from service.settings import Settings
-from tests.service.fakes import FakeEngine
+from tests.service.fakes import FakeEngine, pair_result
 from tests.service.helpers import load_npz, metric, pair_files, parse_metrics, random_pair
 
 
@@ -46,6 +46,18 @@ def test_every_service_error_maps_to_its_status_and_body(app_client: tuple[TestC
     assert metric(samples, "cfnet_requests_total", transport="http", method="POST /disparity", status="503") == 3
     bad_id = client.post("/disparity", files=files, headers={"X-Request-ID": "bad id\twith spaces"})
     assert bad_id.headers["x-request-id"] != "bad id\twith spaces" and len(bad_id.headers["x-request-id"]) == 32
+
+
+def test_the_openapi_document_names_every_header_an_answer_has() -> None:
+    """The headers the service sends (random weights: the warning too) are all documented."""
+    engine = FakeEngine(respond=pair_result)  # random weights: X-CFNet-Warning is sent
+    app = create_app(engine, Metrics(), Settings(allow_random_weights=True))
+    with TestClient(app) as client:
+        r = client.post("/disparity", files=pair_files(*random_pair(64, 128, seed=0)))
+        documented = client.get("/openapi.json").json()["paths"]["/disparity"]["post"]["responses"]["200"]["headers"]
+    sent = {k for k in r.headers if k.startswith("x-cfnet-") or k in ("x-request-id", "server-timing")}
+    assert r.status_code == 200 and "x-cfnet-warning" in sent and "x-cfnet-device" in sent
+    assert sent <= {name.lower() for name in documented}, sent - {name.lower() for name in documented}
 
 
 def test_admitted_before_the_body_is_read_and_released_after_the_answer(
