@@ -18,17 +18,26 @@ REPO = Path(__file__).resolve().parents[2]
 DEPLOY = REPO / "deploy"
 
 
-def load_render() -> ModuleType:
-    """deploy/render.py as a module (deploy/ is scripts, not a package)."""
-    name = "cfnet_deploy_render"
+def _load_script(name: str, path: Path) -> ModuleType:
+    """The script at ``path`` as the module ``name``, loaded once (the repository's scripts are no package)."""
     if name in sys.modules:
         return sys.modules[name]
-    spec = importlib.util.spec_from_file_location(name, DEPLOY / "render.py")
+    spec = importlib.util.spec_from_file_location(name, path)
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
     sys.modules[name] = module
     spec.loader.exec_module(module)
     return module
+
+
+def load_render() -> ModuleType:
+    """deploy/render.py as a module."""
+    return _load_script("cfnet_deploy_render", DEPLOY / "render.py")
+
+
+def load_check_lock() -> ModuleType:
+    """requirements/check_lock.py (the lock files' check of ``make lint``) as a module."""
+    return _load_script("check_lock", REPO / "requirements" / "check_lock.py")
 
 
 class Daemon(Protocol):

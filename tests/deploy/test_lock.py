@@ -8,28 +8,15 @@ The development venv itself is what requirements/dev.lock says.
 from __future__ import annotations
 
 import importlib.metadata
-import importlib.util
 import re
 import shutil
-import sys
 from pathlib import Path
-from types import ModuleType
 
 import pytest
 
-from tests.deploy.support import REPO
+from tests.deploy.support import REPO, load_check_lock
 
-
-def _checker() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("check_lock", REPO / "requirements" / "check_lock.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["check_lock"] = module
-    spec.loader.exec_module(module)
-    return module
-
-
-check_lock = _checker()
+check_lock = load_check_lock()
 
 
 @pytest.fixture

@@ -19,7 +19,7 @@ import yaml
 
 from service.metrics import Metrics
 from service.settings import Settings
-from tests.deploy.support import DEPLOY, REPO, load_render
+from tests.deploy.support import DEPLOY, REPO, load_check_lock, load_render
 
 render = load_render()
 env_table = None
@@ -372,7 +372,7 @@ def test_dockerfile_shape() -> None:
     # ships 3.12-only files that fail it on Python 3.10/3.11)
     assert 'pip install --require-hashes -r "${LOCK}"' in text
     assert not re.search(r"compileall[^\n]*/opt/venv", text)
-    from tests.deploy.test_lock import check_lock
+    check_lock = load_check_lock()
 
     for variant in ("cpu", "gpu"):
         lock = REPO / "docker" / "requirements" / f"{variant}.lock"

@@ -16,7 +16,7 @@ from model import cost_volume as cv
 from model.cfnet import CFNet, _to_full
 from model.config import CFNetConfig
 from model.layers import spp_windows
-from tests.model.conftest import fixture_failures
+from tests.model.fakes import fixture_failures
 
 log = logging.getLogger(__name__)
 

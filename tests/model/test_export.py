@@ -21,8 +21,8 @@ import torch.nn.functional as F
 from model import cost_volume as cv
 from model.cfnet import CFNet
 from model.layers import avg_pool_by_reshape, spp_windows, spp_windows_symbolic
-from tests.conftest import OnnxExports
-from tests.model.conftest import fixture_failures
+from tests.fakes import OnnxExports
+from tests.model.fakes import fixture_failures
 
 log = logging.getLogger(__name__)
 

@@ -14,7 +14,7 @@ from torch import nn
 from model.cfnet import CFNet
 from model.config import CFNetConfig
 from model.fast import FusedConv, optimize_for_inference
-from tests.model.conftest import fixture_failures
+from tests.model.fakes import fixture_failures
 
 
 def _bn(c: int, dims: int, seed: int) -> nn.Module:

@@ -2,7 +2,7 @@
 
 The unit tests (numpy, the gRPC bridge against the fake front-end) need no ROS. The live tests
 need rclpy (``pip install 'cfnet-service[ros]'``, in the dev lock) and are skipped without it,
-except in CI (``CFNET_TEST_REQUIRE_SYSTEM=1``, tests/conftest.py), where a missing or unloadable
+except in CI (``CFNET_TEST_REQUIRE_SYSTEM=1``, tests/fakes.py), where a missing or unloadable
 rclpy fails them.
 
 The live graph is confined: its own ROS domain, discovery on localhost, Fast DDS on a
@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.conftest import require_system
+from tests.fakes import require_system
 from tests.ros2.graph import Live, live_graph
 from tests.ros2.support import UNSET, Harness, rclpy_error, ros_environment
 

@@ -11,11 +11,11 @@ from typing import Any
 import numpy as np
 import pytest
 
-from tests.conftest import REQUIRE_SYSTEM
+from tests.fakes import REQUIRE_SYSTEM
 from tests.ros2.support import rclpy_error
 
 if (_why := rclpy_error()) is not None:
-    if REQUIRE_SYSTEM:  # CI (tests/conftest.py): rclpy is in the dev lock, so it must load
+    if REQUIRE_SYSTEM:  # CI (tests/fakes.py): rclpy is in the dev lock, so it must load
         raise ImportError(_why)
     pytest.skip(_why, allow_module_level=True)
 

@@ -7,7 +7,7 @@ from typing import Any
 
 import pytest
 
-from tests.conftest import OnnxExports
+from tests.fakes import OnnxExports
 
 BACKENDS = ("torch", "onnxruntime")
 

@@ -12,7 +12,7 @@ from PIL import Image
 
 from model.data import photos
 from model.data.photos import PHOTO_SOURCES, PhotoFile, PhotoSource, PhotoSourceMissingError
-from tests.conftest import require_system
+from tests.fakes import require_system
 
 COUNTS = {"skimage": 18, "lomiri": 14, "mate": 12, "plasma": 11, "opencv": 18}
 

@@ -3,7 +3,7 @@ what a missing or changed source does.
 
 A test of an optional source (a Debian wallpaper package) runs where the package is installed; where
 it is not, it is skipped, except in CI (``CFNET_TEST_REQUIRE_SYSTEM=1``, after deploy/ci_checks.sh has
-installed them), where a missing package fails it (tests/conftest.py's ``require_system``).
+installed them), where a missing package fails it (tests/fakes.py's ``require_system``).
 """
 
 from __future__ import annotations

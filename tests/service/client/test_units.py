@@ -20,7 +20,7 @@ from service.client.grpc_client import channel_options, service_config, target_h
 from service.client.messages import result_from_message, serialize
 from service.client.tls import cause_of, certificate_validity
 from service.wire.stubs import pb
-from tests.conftest import require_system
+from tests.fakes import require_system
 from tests.service.client.support import OPENSSL, FleetCerts, make_fleet_certs
 from tests.service.helpers import REPO
 

@@ -12,7 +12,7 @@ from pydantic import ValidationError
 
 from service.settings import Settings
 from service.workers.process import WorkerSpec, build_predictor
-from tests.conftest import OnnxExports
+from tests.fakes import OnnxExports
 from tests.service.helpers import REPO
 
 

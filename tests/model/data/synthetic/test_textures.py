@@ -60,7 +60,7 @@ def test_photo_sources_reach_the_texture_bank() -> None:
             np.random.default_rng(3),
         )
     except PhotoSourceMissingError as e:
-        from tests.conftest import require_system
+        from tests.fakes import require_system
 
         require_system(False, f"mate-backgrounds is not installed ({e})")
         return
