@@ -1,4 +1,4 @@
-"""The GPU check of issue 12: every GPU measurement in one run, into one results file.
+"""The GPU check: every GPU measurement of docs/gpu.md in one run, into one results file.
 
     bash bench/gpu_check.sh --device cuda            # sets up the environment, then runs this
     python bench/gpu_check.py run --device cuda --out DIR [--budget-s 420]
@@ -34,7 +34,7 @@ Sections (defaults for ``--device cuda``; ``--device cpu`` dry-runs the same cod
 * ``compile``: ``torch.compile`` (inductor, default and reduce-overhead modes, each in its own
   process) on the bf16 fast path at 384×1248: compile time, median and p99 beside eager in the
   same process; kept only where it wins;
-* ``tensorrt``: the hook of issue 14: when ``bench/gpu_trt.sh`` exists, it runs with
+* ``tensorrt``: the TensorRT section's hook: when ``bench/gpu_trt.sh`` exists, it runs with
   ``GPU_TRT_JSON`` naming a file for its JSON results, which land under ``tensorrt``.
 """
 

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The GPU check of issue 12: set up what is missing, then every GPU measurement into ONE results file.
+# The GPU check (docs/gpu.md): set up what is missing, then every GPU measurement into ONE results file.
 #
 #   bash bench/gpu_check.sh --device cuda [--out DIR] [--budget-s 420] [--quick] [--sections a,b]
 #   bash bench/gpu_check.sh --device cpu            # the dry run here: the same code on tiny sizes
@@ -21,7 +21,7 @@
 # for a CUDA torch when the Python's torch has none. Then the gRPC stubs are generated.
 # GPU_CHECK_INSTALL=always installs the carried wheels even when nothing is missing.
 #
-# Issue 14's TensorRT section: bench/gpu_trt.sh, when present, runs last (GPU_TRT_JSON names the
+# The TensorRT section: bench/gpu_trt.sh, when present, runs last (GPU_TRT_JSON names the
 # file for its JSON results; see bench/gpucheck/sections/external.py).
 set -u
 cd "$(dirname "$0")/.."

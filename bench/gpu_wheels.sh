@@ -41,7 +41,7 @@ for p in manylinux_2_28_x86_64 manylinux_2_27_x86_64 manylinux_2_17_x86_64 manyl
 done
 $PIP download -q --no-deps --only-binary=:all: --python-version "$PYVER" --implementation cp \
   "${PLATFORMS[@]}" -d "$DEST" "${PACKAGES[@]}"
-# the list gpu_check.sh installs (other wheels in the folder, issue 14's TensorRT ones, are not its)
+# the list gpu_check.sh installs (other wheels in the folder, such as TensorRT's, are not its)
 python3 - "$DEST" "${PACKAGES[@]}" >"$DEST/gpu_check.wheels" <<'EOF'
 import pathlib, re, sys
 dest, wanted = pathlib.Path(sys.argv[1]), sys.argv[2:]

@@ -27,9 +27,9 @@ and *download* (waits on the compute; device maps → pinned host maps, non-bloc
 :class:`PendingBatch` whose :meth:`~PendingBatch.result` waits for the download and crops each pair
 back to its own size. So when a caller submits batch k+1 before it takes the result of batch k,
 batch k+1's host copy, upload and normalisation run while batch k computes, and batch k's download
-and cropping run while batch k+1 computes (service/worker.py does this when the engine hands it
-two batches, ``batches_per_worker`` ≥ 2). With one batch at a time nothing crosses batches: the
-copies then add to the forward (per 384×1248 pair 2.9 MB up and 11.5 MB down).
+and cropping run while batch k+1 computes (service/workers/process.py does this when the engine
+hands it two batches, ``batches_per_worker`` ≥ 2). With one batch at a time nothing crosses
+batches: the copies then add to the forward (per 384×1248 pair 2.9 MB up and 11.5 MB down).
 
 Numerics: the eager path runs exactly the operations of ``Predictor._forward`` on the same input
 values, so its outputs are bit-for-bit those of the plain path. A CUDA graph replays the kernels

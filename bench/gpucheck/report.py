@@ -134,7 +134,7 @@ def render(results: dict[str, Any]) -> str:
 
 
 def _goals(results: dict[str, Any]) -> list[str]:
-    """Issue 12's goals on an H100, read off the results (CUDA runs only)."""
+    """The GPU goals on an H100 (docs/gpu.md), read off the results (CUDA runs only)."""
     if not str(results.get("device", "")).startswith("cuda"):
         return ["## Goals", "", "(a CPU dry run: the goals are about an H100)", ""]
     s = results.get("sections", {})

@@ -103,7 +103,7 @@ def test_config_validation() -> None:
     with pytest.raises(ValueError, match="random"):
         PredictorConfig()
     with pytest.raises(ValueError, match="CUDA"):
-        PredictorConfig(allow_random_weights=True, precision="fp16")  # bf16 runs on CPUs too (issue 12)
+        PredictorConfig(allow_random_weights=True, precision="fp16")  # bf16 runs on CPUs too (the fast path)
     with pytest.raises(ValueError, match="multiple of 32"):
         PredictorConfig(allow_random_weights=True, max_disparity=100)
 

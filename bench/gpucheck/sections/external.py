@@ -1,5 +1,5 @@
 """The sections that run other scripts: ``service`` (bench/bench_service.py on the device) and
-``tensorrt`` (issue 14's bench/gpu_trt.sh, when it exists)."""
+``tensorrt`` (bench/gpu_trt.sh, the TensorRT script, when it exists)."""
 
 from __future__ import annotations
 
@@ -41,7 +41,7 @@ def section_service(cfg: dict[str, Any], part: Part) -> None:
 
 
 def section_tensorrt(cfg: dict[str, Any], part: Part) -> None:
-    """Issue 14's hook: ``bash bench/gpu_trt.sh OUT_DIR`` when the script exists.
+    """The TensorRT hook: ``bash bench/gpu_trt.sh OUT_DIR`` when the script exists.
 
     It gets this Python as ``PY`` and ``PYTHON`` (with the set-up's PYTHONPATH), a scratch
     ``OUT_DIR``, and ``GPU_TRT_JSON``: a file whose JSON, if the script writes one, is kept under
@@ -49,7 +49,7 @@ def section_tensorrt(cfg: dict[str, Any], part: Part) -> None:
     """
     script = REPO / "bench" / "gpu_trt.sh"
     if not script.is_file():
-        part.data.update(status="skipped", reason="bench/gpu_trt.sh is not there (issue 14 adds it)")
+        part.data.update(status="skipped", reason="bench/gpu_trt.sh is not there (no TensorRT script)")
         part.save()
         return
     with tempfile.TemporaryDirectory() as tmp:
