@@ -56,7 +56,9 @@ def _seconds_per_step(run: Path) -> float:
     return float(np.median(rates)) if rates else float("nan")
 
 
-def run_lever(name: str, overrides: list[str], cfg: dict, out_root: Path, threads: int) -> Path:
+def run_lever(
+    name: str, overrides: list[str], cfg: dict, out_root: Path, threads: int, train_threads: int | None
+) -> Path:
     run = out_root / name
     result = run / "suite.json"
     if result.is_file():
@@ -69,6 +71,8 @@ def run_lever(name: str, overrides: list[str], cfg: dict, out_root: Path, thread
     ck = _latest_checkpoint(run)
     if ck is None or int(ck.stem.split("_")[1]) < steps:
         cmd = [py, "-m", "model.train", "--config", cfg["base"], *overrides, f"name={name}", f"out_dir={run}"]
+        if train_threads is not None:  # a machine shared with other work: one thread stalls less at barriers
+            cmd.append(f"num_threads={train_threads}")
         subprocess.run([*cmd, "--resume", "auto"], cwd=ROOT, env=env, check=True)
     ck = _latest_checkpoint(run)
     assert ck is not None
@@ -131,7 +135,8 @@ def main() -> int:
     p.add_argument("--levers", type=Path, default=ROOT / "configs/levers/round4.yaml")
     p.add_argument("--out", type=Path, default=ROOT / "runs/levers")
     p.add_argument("--only", help="comma-separated levers to run (default: all, in order)")
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--threads", type=int, default=2, help="torch threads of the suite's scoring")
+    p.add_argument("--train-threads", type=int, default=None, help="override the recipe's num_threads")
     p.add_argument("--report", action="store_true", help="print the table of finished levers and exit")
     a = p.parse_args()
     cfg = yaml.safe_load(a.levers.read_text())
@@ -140,7 +145,7 @@ def main() -> int:
         names = list(cfg["levers"]) if not a.only else a.only.split(",")
         for name in names:
             t0 = time.time()
-            run_lever(name, list(cfg["levers"][name]), cfg, a.out, a.threads)
+            run_lever(name, list(cfg["levers"][name]), cfg, a.out, a.threads, a.train_threads)
             print(f"{time.strftime('%H:%M:%S')} lever {name} done in {time.time() - t0:.0f} s", flush=True)
     print(report(cfg, a.out))
     return 0

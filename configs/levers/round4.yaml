@@ -34,3 +34,13 @@ levers:
   # data: foliage and thin structures (a third of the objects)
   foliage:
     - train.foliage_prob=0.33
+  # round three's own changes, each taken back out of the control (the control moved away from round
+  # two on the camera and thin sets within 150 steps: which of them did it?)
+  no_subpixel:
+    - subpixel_weight=0.0
+  point_render:
+    - train.render=point
+    - train.jpeg_mode=independent
+    - train.blur_asym=0.3
+  skimage_photos:
+    - train.photo_sources=[skimage]
