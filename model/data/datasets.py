@@ -2,9 +2,8 @@
 
 Every reader is a ``torch.utils.data.Dataset`` whose items are :class:`~model.data.types.StereoSample`
 (uint8 RGB images, float32 disparity with 0 = invalid, or None without GT). None of them augments:
-training wraps a reader in :class:`~model.data.stream.TrainStream` (:mod:`model.data.stream`, its
-names importable from here too), which adds the §14.1 augmentations with a seed per sample so that a
-run is reproducible and resumable.
+training wraps a reader in :class:`~model.data.stream.TrainStream` (:mod:`model.data.stream`), which
+adds the §14.1 augmentations with a seed per sample so that a run is reproducible and resumable.
 
 Expected layouts (only the parts that are read):
 
@@ -36,7 +35,6 @@ from torch.utils.data import Dataset
 
 from model.data.augment import half_resolution
 from model.data.io import read_disparity, read_image
-from model.data.stream import TrainStream, collate_samples, sample_to_tensors
 from model.data.synthetic import SyntheticConfig, generate_scene
 from model.data.types import StereoSample
 
@@ -50,10 +48,7 @@ __all__ = [
     "SceneFlowDataset",
     "StereoDataset",
     "SyntheticDataset",
-    "TrainStream",
     "build_dataset",
-    "collate_samples",
-    "sample_to_tensors",
 ]
 
 logger = logging.getLogger(__name__)

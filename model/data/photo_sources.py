@@ -1,7 +1,7 @@
 """The texture bank's registry: which installed packages ship photographs, which of their files are
 used, the sha256 of each as the pinned package version ships it, and its licence.
 
-* ``skimage`` (the default, 18 photographs): scikit-image's ``skimage/data``, the bank of round two;
+* ``skimage`` (the default, 18 photographs): scikit-image's ``skimage/data``, the bank of configs/photo_cpu.yaml;
 * ``lomiri`` (14): Debian ``lomiri-wallpapers-16.04``, photographs by named photographers (CC);
 * ``mate`` (12): the nature set of Debian ``mate-backgrounds``;
 * ``plasma`` (11): the photographs among Debian ``plasma-workspace-wallpapers``;
@@ -67,7 +67,8 @@ class PhotoSource:
         roots: candidate directories, in order; the first that exists is the source's root.
         files: the photographs, in bank order.
         max_side: the longer side is reduced to this (area averaging) as a photograph is loaded;
-            None keeps the shipped size (scikit-image's, unchanged since round two).
+            None keeps the shipped size (scikit-image's photographs, which configs/photo_cpu.yaml's stream
+            was drawn from at that size).
         licence_text: where the licence texts live on an installed system.
         held_out: for evaluation only: a training stream must never draw from it.
     """
@@ -99,7 +100,8 @@ def package_dir(module: str, *sub: str) -> list[Path]:
 # The sources. Every list was made by looking at each file: photographs only (no drawings, renders,
 # logos, gradients or synthetic figures). Hashes: the files of the package version named in `package`.
 
-# skimage/data files used as texture sources (the bank of round two, unchanged). Excluded on purpose:
+# skimage/data files used as texture sources (configs/photo_cpu.yaml's bank: its stream reproduces only
+# with exactly these). Excluded on purpose:
 # motorcycle_left/right.png (the test pair), horse.png (a binary silhouette), logo.png, phantom.png,
 # chessboard_*.png (drawings), microaneurysms.png (102×102, too small), and the non-image files.
 # color.png is a rendered colour wheel, not a photograph: kept, so that the default bank stays round
@@ -410,7 +412,7 @@ PHOTO_SOURCES: dict[str, PhotoSource] = {
 
 DEFAULT_PHOTO_SOURCES: tuple[str, ...] = ("skimage",)
 
-# the default bank's file names (kept for callers of round two)
+# the default bank's file names, in bank order
 PHOTO_FILES: tuple[str, ...] = tuple(f.path for f in _SKIMAGE)
 
 

@@ -8,7 +8,7 @@ same with photographs that installed packages ship, so nothing is downloaded at 
 The bank is a list of named sources (:data:`PHOTO_SOURCES`, the registry in
 :mod:`model.data.photo_sources`): each a package and the files of it that are photographs, with the
 sha256 of every file as the pinned package version ships it; ``skimage`` (scikit-image's 18
-photographs, round two's bank) is the default, the Debian wallpaper sources are opt-in. This module
+photographs, configs/photo_cpu.yaml's bank) is the default, the Debian wallpaper sources are opt-in. This module
 loads them (once per process and set of sources) and cuts textures from them. A requested source
 that is not installed raises :class:`PhotoSourceMissingError` naming what to install; a file whose
 bytes differ from the pinned version's raises :class:`PhotoSourceMismatchError` (the bank, hence
@@ -145,7 +145,7 @@ def load_photos(sources: Iterable[str] | str = DEFAULT_PHOTO_SOURCES) -> tuple[P
 def load_photo_bank(sources: Iterable[str] | str = DEFAULT_PHOTO_SOURCES) -> tuple[np.ndarray, ...]:
     """The texture photographs as float32 (H, W, 3) RGB in [0, 1]; grey ones repeated to 3 channels.
 
-    The default is scikit-image's 18 photographs, exactly as in round two.
+    The default is scikit-image's 18 photographs, read exactly as configs/photo_cpu.yaml's stream read them.
     """
     return _bank(normalize_sources(sources))
 
@@ -194,7 +194,7 @@ def photo_texture(
     texture pixels (log-uniform), so both minified detail and magnified, blurrier surfaces appear;
     rotation: any angle half of the time, within ±20° otherwise (man-made surfaces are often
     upright); mirrored half of the time; reflected at the borders where the transformed photograph
-    does not cover the canvas. With the default sources the stream is round two's, draw for draw.
+    does not cover the canvas. With the default sources the stream is configs/photo_cpu.yaml's, draw for draw.
     """
     bank = load_photo_bank(sources)
     idx = int(rng.integers(len(bank)))

@@ -3,8 +3,8 @@
 The loop and its metrics (:mod:`~model.evaluate.loop`), the baselines (:mod:`~model.evaluate.baselines`:
 StereoSGBM), the colour maps (:mod:`~model.evaluate.visualize`), the table and files
 (:mod:`~model.evaluate.report`) and the command line (:mod:`~model.evaluate.cli`, ``python -m
-model.evaluate``; docs/training.md). The names below are importable from ``model.evaluate`` as they
-were when it was one module.
+model.evaluate``; docs/training.md), and the held-out suite (:mod:`~model.evaluate.suite`, ``python -m
+model.evaluate.suite``). The names below are the package's public API.
 """
 
 from model.evaluate.baselines import SGBMMatcher, fill_invalid_background

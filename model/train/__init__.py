@@ -2,8 +2,8 @@
 with its validation in :mod:`~model.train.validation`) and the command line (:mod:`~model.train.cli`,
 ``python -m model.train``; docs/training.md).
 
-The names below are importable from ``model.train`` as they were when it was one module;
-:func:`export_weights` lives beside the checkpoint format, in :mod:`model.checkpoint`.
+The names below are the package's public API; :func:`export_weights` lives beside the checkpoint
+format, in :mod:`model.checkpoint`, and is importable from here because shipping weights ends a run.
 """
 
 from model.checkpoint import export_weights

@@ -34,8 +34,9 @@ class SyntheticConfig:
             independently for each view (0: none; only if photometric).
         blur_asym: relative difference of the two views' blur (σ_right = σ·U(1 - s, 1 + s)).
         jpeg_prob: probability, per view, of JPEG compression at quality 55-95 (only if photometric).
-        render: how pixels are formed (:mod:`model.data.synthetic.render`). "point" (default; rounds one and two): left
-            view = texels, right view = bilinear samples, so the right view's sharpness depends on
+        render: how pixels are formed (:mod:`model.data.synthetic.render`). "point" (the default, so
+            that earlier recipes' streams reproduce): left view = texels, right view = bilinear
+            samples, so the right view's sharpness depends on
             the disparity's fraction. "area": both views integrate one band-limited continuous scene
             over each pixel's area, z-buffered per sub-sample; neither view's sharpness does.
         supersample: sub-samples per pixel along x in "area" mode (ignored by "point"). 4 keeps a
@@ -46,16 +47,17 @@ class SyntheticConfig:
             "paired": with probability ``jpeg_prob`` both views are compressed, at qualities within
             ±5 of each other, as a robot that streams both cameras with one encoder setting sends them.
         photo_sources: the texture bank's sources (:data:`model.data.photos.PHOTO_SOURCES`; default
-            scikit-image's 18 photographs, round two's bank; docs/textures.md).
+            scikit-image's 18 photographs, the bank of configs/photo_cpu.yaml; docs/textures.md).
         fill_prob: probability that a scene has the "fill" layout (:mod:`model.data.synthetic.geometry`)
-            instead of rounds one to three's (a far background, objects anywhere in front of it,
+            instead of the default layout (a far background, objects anywhere in front of it,
             sizes independent of depth): a ground plane that runs from far at the top to near at
             the bottom and objects whose size grows with their disparity, as near things are big in
             a real view, so the pixels' disparities spread over the whole range up to
             ``max_disparity``. Drawn only when strictly between 0 and 1.
         foliage_prob: probability that a foreground object is foliage: thin branches with clusters of
             small leaves, with the background showing through it (large, fragmented occlusions).
-        The camera model (only if photometric; the defaults are rounds one to three's, draw for draw):
+        The camera model (only if photometric; the defaults draw what the recipes before these keys
+        drew, so their streams reproduce):
         gamma_range: per-view gamma, log-uniform in [lo, hi].
         noise_range: per-view Gaussian noise σ (in [0, 1] units), uniform in [lo, hi].
         shot_noise: signal-dependent noise, σ² = k·v, k uniform in [lo, hi] per view; (0, 0): none.

@@ -32,8 +32,8 @@ def gain_gamma_noise(
 
     Gamma is log-uniform in ``gamma_range``; Gaussian noise σ uniform in ``noise_range``; with
     ``shot_noise`` (k uniform in it, drawn only when its upper end is > 0) a signal-dependent term of
-    variance k·v is added as a photon-limited sensor has. The defaults draw exactly rounds one to
-    three's numbers.
+    variance k·v is added as a photon-limited sensor has. The defaults draw exactly what the function drew
+    before the ranges were settings, so existing recipes' streams reproduce.
     """
     gain = rng.uniform(0.75, 1.25) * rng.uniform(0.93, 1.07, size=3)
     gamma = float(np.exp(rng.uniform(np.log(gamma_range[0]), np.log(gamma_range[1]))))
