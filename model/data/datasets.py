@@ -317,6 +317,45 @@ class _Concat(StereoDataset):
         return self.parts[part][index - int(self.offsets[part])]
 
 
+class _First(StereoDataset):
+    """The first ``n`` pairs of a reader."""
+
+    def __init__(self, base: StereoDataset, n: int) -> None:
+        if n <= 0:
+            raise ValueError(f"pairs must be positive, got {n}")
+        self.base, self.n = base, min(n, len(base))
+        self.name = base.name
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, index: int) -> StereoSample:
+        if not 0 <= index < self.n:
+            raise IndexError(index)
+        return self.base[index]
+
+
+def _suite(path: str, pairs: int | None = None, sets: Sequence[str] | None = None) -> StereoDataset:
+    """The sets of a held-out suite file (``model.evaluate.suite``'s format: a ``sets`` mapping of
+    dataset specs), each cut to its first ``pairs`` pairs, one after another: how a training run
+    validates on the suite without writing its sets twice."""
+    import yaml
+
+    raw = yaml.safe_load(Path(path).read_text())
+    if not isinstance(raw, dict) or not isinstance(raw.get("sets"), dict):
+        raise ValueError(f"{path}: not a suite (a mapping with a `sets` mapping of dataset specs)")
+    names = list(raw["sets"]) if sets is None else list(sets)
+    unknown = [n for n in names if n not in raw["sets"]]
+    if unknown:
+        raise ValueError(f"{path}: unknown set(s) {unknown}; the suite has {list(raw['sets'])}")
+    parts = [build_dataset(dict(raw["sets"][n])) for n in names]
+    if pairs is not None:
+        parts = [_First(p, int(pairs)) for p in parts]
+    ds = _Concat(parts)
+    ds.name = f"suite/{Path(path).stem}(" + ",".join(names) + ")"
+    return ds
+
+
 _BUILDERS: dict[str, Callable[..., StereoDataset]] = {
     "sceneflow": SceneFlowDataset,
     "kitti": KittiDataset,
@@ -324,6 +363,7 @@ _BUILDERS: dict[str, Callable[..., StereoDataset]] = {
     "eth3d": ETH3DDataset,
     "list": ListFileDataset,
     "motorcycle": MotorcycleDataset,
+    "suite": _suite,
 }
 
 
@@ -331,7 +371,8 @@ def build_dataset(spec: dict[str, Any]) -> StereoDataset:
     """Build a reader from a config mapping.
 
     ``{"type": "synthetic", "height", "width", "max_disparity", "length", "seed", ...}``,
-    ``{"type": "kitti", "root", "year"}``, ``{"type": "concat", "parts": [spec, ...]}``, where any spec
+    ``{"type": "kitti", "root", "year"}``, ``{"type": "concat", "parts": [spec, ...]}``,
+    ``{"type": "suite", "path": "configs/suites/heldout.yaml", "pairs": 8}`` (each set's first pairs), where any spec
     may carry ``repeat: n`` (the reference repeats ETH3D twice in its fine-tuning mix). Other types:
     sceneflow, middlebury, eth3d, list, motorcycle, with their constructor arguments as keys.
     """

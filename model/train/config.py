@@ -132,7 +132,10 @@ class TrainConfig:
 
 
 def _refuse_held_out(spec: dict[str, Any]) -> None:
-    """A training spec (and every part of a concat) may not texture scenes with a held-out source."""
+    """A training spec (and every part of a concat) may neither be a held-out suite nor texture scenes
+    with a held-out source."""
+    if spec.get("type") == "suite":
+        raise ValueError("a held-out suite cannot be a training set: it judges checkpoints (val: may use it)")
     if spec.get("type") == "concat":
         for part in spec.get("parts", []):
             _refuse_held_out(part)

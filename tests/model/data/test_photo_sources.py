@@ -74,3 +74,17 @@ def test_the_held_out_photographs_load() -> None:
     assert all(p.image.dtype == np.float32 and p.image.ndim == 3 and p.image.shape[2] == 3 for p in photos)
     names = {p.path for p in photos}
     assert not any(n.startswith(("aloe", "tsukuba", "rubberwhale", "left", "right")) for n in names)
+
+
+def test_the_suite_validates_but_never_trains() -> None:
+    from model.data.datasets import build_dataset
+
+    suite = {"type": "suite", "path": str(REPO / "configs" / "suites" / "heldout.yaml"), "pairs": 1}
+    ds = build_dataset({**suite, "sets": ["fullrange", "thin"]})
+    assert len(ds) == 2 and ds.name == "suite/heldout(fullrange,thin)"
+    assert ds[0].disparity is not None and ds[0].left.shape == (256, 512, 3)
+    with pytest.raises(ValueError, match="unknown set"):
+        build_dataset({**suite, "sets": ["nope"]})
+    TrainConfig(train={"type": "synthetic", "length": 1}, val=suite, max_steps=1)
+    with pytest.raises(ValueError, match="held-out suite"):
+        TrainConfig(train=suite, max_steps=1)
