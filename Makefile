@@ -44,14 +44,14 @@ test: .venv/.installed  ## the whole test suite, as CI runs it
 	OMP_WAIT_POLICY=PASSIVE $(PY) -m pytest -q
 
 lint: .venv/.installed  ## ruff, the lock files, the committed gRPC stubs against proto/, the import contracts, the picture
-	$(PY) -m ruff check model service cfnet_geometry tests bench deploy tools requirements
+	$(PY) -m ruff check model service cfnet_geometry cfnet_recordings tests bench deploy tools requirements
 	$(PY) requirements/check_lock.py check
 	$(PY) -m service.proto_gen --check
 	$(dir $(PY))lint-imports
 	$(PY) tools/import_graph.py --check
 
 typecheck: .venv/.installed
-	$(PY) -m mypy model service cfnet_geometry
+	$(PY) -m mypy model service cfnet_geometry cfnet_recordings
 
 proto: .venv/.installed  ## regenerate the committed gRPC stubs (service/wire/pb/) from proto/; commit them
 	$(PY) -m service.proto_gen

@@ -3,10 +3,11 @@
     python tools/import_graph.py            # rewrite the graph between the markers of docs/ARCHITECTURE.md
     python tools/import_graph.py --check    # exit 1 when the committed graph is not what the code imports
 
-Every module of ``service``, ``model`` and ``cfnet_geometry`` is read by grimp (what import-linter
-reads: imports inside functions count too) and folded into its node: ``service``'s and
-``model``'s direct children (``service.grpc.edge`` is drawn as ``service.grpc``; the server's
-shared pieces, its contract's bottom layer, as one node), and ``cfnet_geometry``. An arrow
+Every module of ``service``, ``model``, ``cfnet_geometry`` and ``cfnet_recordings`` is read by
+grimp (what import-linter reads: imports inside functions count too) and folded into its node:
+``service``'s and ``model``'s direct children (``service.grpc.edge`` is drawn as ``service.grpc``;
+the server's shared pieces, its contract's bottom layer, as one node), and each neutral package
+(``cfnet_geometry``, ``cfnet_recordings``) as one. An arrow
 ``a --> b`` means some module of ``a`` imports one of ``b``. The
 nodes sit in the rooms of the contracts in ``pyproject.toml`` (``[tool.importlinter]``), which
 ``make lint`` checks; this picture only shows them.
@@ -26,7 +27,9 @@ REPO = Path(__file__).resolve().parents[1]
 DOC = REPO / "docs" / "ARCHITECTURE.md"
 BEGIN = "<!-- import-graph:begin (python tools/import_graph.py writes this block) -->"
 END = "<!-- import-graph:end -->"
-PACKAGES = ("service", "model", "cfnet_geometry")
+PACKAGES = ("service", "model", "cfnet_geometry", "cfnet_recordings")
+#: The neutral packages: each imports nothing else of ours, and is drawn as one node.
+NEUTRAL = ("cfnet_geometry", "cfnet_recordings")
 #: The robot's room (client side) and what stands apart from the server's layers.
 ROBOT = ("service.client", "service.ros2")
 WIRE = ("service.wire", "service.pb", "service.proto_gen")
@@ -40,7 +43,7 @@ SHARED_NODE = "service.shared"
 def node_of(module: str) -> str:
     """The drawn node of a module: ``service.X`` / ``model.X`` (X a direct child), or the package."""
     parts = module.split(".")
-    if parts[0] == "cfnet_geometry" or len(parts) == 1:
+    if parts[0] in NEUTRAL or len(parts) == 1:
         return parts[0]
     node = ".".join(parts[:2])
     return SHARED_NODE if node in SHARED else node
@@ -63,13 +66,13 @@ def _room(node: str) -> str:
         return "robot"
     if node.startswith(WIRE):
         return "wire"
-    if node == "cfnet_geometry":
+    if node in NEUTRAL:
         return "neutral"
     return node.split(".")[0]
 
 
 _ROOMS = {
-    "robot": "the robot's room: imports itself and the wire",
+    "robot": "the robot's room: imports itself, the wire and cfnet_recordings",
     "wire": "the wire: the contract both sides share",
     "service": "the server: __main__ -> main -> server -> http | grpc -> engine -> workers -> shared",
     "model": "model: torch; only service.workers.process imports it",

@@ -30,7 +30,8 @@ SERVER_ONLY = ("torch", "fastapi", "uvicorn", "starlette", "pydantic", "promethe
 #: The only files of ours a robot gets: the package's __init__ and the robot's room and the wire
 #: (the import contracts of pyproject.toml: the client imports only itself and the wire).
 ROBOT_FILES = ("service/__init__.py", "service/__pycache__/__init__.", "service/py.typed", "service/client/",
-               "service/wire/", "service/pb/", "service/ros2/", "../../../bin/cfnet-ros2")  # fmt: skip
+               "service/wire/", "service/pb/", "service/ros2/", "cfnet_recordings/",
+               "../../../bin/cfnet-ros2")  # fmt: skip
 
 
 def _export(dest: Path) -> Path:
@@ -118,34 +119,39 @@ def test_client_install_has_no_server_and_reaches_the_server(
     installed = {line.split("==")[0].lower().replace("_", "-") for line in listed.splitlines() if "==" in line}
     assert "cfnet-robot" in installed and {"grpcio", "protobuf", "httpx", "numpy", "pillow", "rosbags"} <= installed
     assert not installed & set(SERVER_ONLY), sorted(installed & set(SERVER_ONLY))
-    # what the distribution ships: the robot's room and the wire, nothing of the server or the model
+    # what the distribution ships: the robot's room, the wire and cfnet_recordings, nothing of the
+    # server or the model
     shipped = subprocess.run(
         [python, "-c", "from importlib.metadata import files; print('\\n'.join(str(f) for f in files('cfnet-robot')))"],
         capture_output=True, text=True, check=True, cwd=tmp_path,
     ).stdout.split()
     ours = [f for f in shipped if not f.startswith("cfnet_robot-")]
     assert ours and not [f for f in ours if not f.startswith(ROBOT_FILES)], sorted(ours)
-    expected = {"service/client/cli.py", "service/wire/stubs.py", "service/wire/pb/cfnet/v1/stereo_depth_pb2.py"}
+    expected = {"service/client/cli.py", "service/wire/stubs.py", "service/wire/pb/cfnet/v1/stereo_depth_pb2.py",
+                "cfnet_recordings/bag.py", "cfnet_recordings/py.typed"}  # fmt: skip
     assert expected <= set(ours), sorted(ours)
     # run from outside the checkout: the installed package, its stubs from the wheel, nothing heavy
     probe = (
         "import importlib.util, sys, service, service.client, service.client.cli, service.client.bag\n"
+        "import cfnet_recordings\n"
         "from service.pb.cfnet.v1 import stereo_depth_pb2\n"
         "from service.wire.stubs import pb\n"
         "print(service.__file__)\n"
+        "print(cfnet_recordings.__file__)\n"
         "print([m for m in ('torch', 'fastapi', 'uvicorn', 'grpc_tools') if importlib.util.find_spec(m)])\n"
     )
     done = subprocess.run([python, "-c", probe], cwd=tmp_path, env=_venv_env(), capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
-    where, missing = done.stdout.splitlines()
-    assert where.startswith(str(client_venv)) and missing == "[]", done.stdout
+    where, recordings, missing = done.stdout.splitlines()
+    assert where.startswith(str(client_venv)) and recordings.startswith(str(client_venv)), done.stdout
+    assert missing == "[]", done.stdout
     # and from inside the checkout, whose own service/ comes first on the path: its committed stubs
     # import without grpcio-tools, and the CLI starts
     checkout = client_venv.parent / "src"
     done = subprocess.run([python, "-c", probe], cwd=checkout, env=_venv_env(), capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
-    where, missing = done.stdout.splitlines()
-    assert where.startswith(str(checkout)) and missing == "[]", done.stdout
+    where, recordings, missing = done.stdout.splitlines()
+    assert where.startswith(str(checkout)) and recordings.startswith(str(checkout)) and missing == "[]", done.stdout
     done = subprocess.run(
         [python, "-m", "service.client", "--help"], cwd=checkout, env=_venv_env(), capture_output=True, text=True
     )
