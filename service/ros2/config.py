@@ -31,7 +31,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, fields
 from typing import Any
 
-from service.ros2.pairing import SyncConfig
+from cfnet_recordings.pairing import SyncConfig
 
 TRANSPORTS = ("raw", "compressed")
 

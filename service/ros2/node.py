@@ -10,7 +10,8 @@ Topics (relative: remap or push into a namespace, like image_pipeline's ``dispar
   (``stereo_msgs/DisparityImage``), ``uncertainty``, ``depth`` (32FC1), ``points2``
   (``PointCloud2``); ``/diagnostics`` every ``diagnostics_period``.
 
-Executor callbacks convert and pair (:mod:`service.ros2.pairing`), then hand the pair to the
+Executor callbacks convert and pair (:mod:`cfnet_recordings`: the robot's one rule for pairs,
+their camera_info and the camera, which the bag reader shares), then hand the pair to the
 :class:`~service.ros2.bridge.ServiceBridge`; the answers are published from the bridge's
 worker thread, into messages reused from frame to frame
 (:class:`~service.ros2.outputs.MessageBuffers`). Nothing a camera or the service does ends the
@@ -35,22 +36,16 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from stereo_msgs.msg import DisparityImage
 
+from cfnet_recordings.camera import CameraInfoError, StereoCamera
+from cfnet_recordings.images import BadImageError, CameraImage, UnusableEncodingError, compressed_image, raw_image
+from cfnet_recordings.pairing import SIDES, MatchedPair, Side, StereoSynchronizer, pair_camera
 from service.client import Frame, StereoResult
 from service.ros2.bridge import ConnectionState, Job, ServiceBridge
-from service.ros2.camera import (
-    CameraInfoError,
-    StereoCamera,
-    adjusted_disparity,
-    depth_map,
-    stereo_camera,
-    valid_mask,
-)
+from service.ros2.camera import adjusted_disparity, depth_map, valid_mask
 from service.ros2.cloud import organised_points
 from service.ros2.config import NodeConfig
-from service.ros2.conversions import BadImageError, InputImage, UnusableEncodingError, compressed_image, raw_image
 from service.ros2.diagnostics import CameraState, NodeStats, diagnostic_array, status_values
 from service.ros2.outputs import MessageBuffers, disparity_image
-from service.ros2.pairing import SIDES, MatchedPair, Side, StereoSynchronizer
 
 
 @dataclass(frozen=True)
@@ -58,7 +53,7 @@ class Received:
     """An input image as it waits for its partner: header, pixels, seconds spent converting it."""
 
     header: Any
-    image: InputImage
+    image: CameraImage
     convert_s: float
 
 
@@ -67,7 +62,7 @@ class PairContext:
     """What publishing a pair's answer needs: the left header, the camera (None: unknown)."""
 
     header: Any
-    left: InputImage
+    left: CameraImage
     camera: StereoCamera | None
 
 
@@ -182,14 +177,14 @@ class StereoDepthNode:
             self.log.warning(f"{topic}: {exc}; frame dropped", throttle_duration_sec=10.0)
             return
         received = Received(msg.header, image, time.perf_counter() - t0)
-        self._dispatch(self.sync.add_image(side, stamp_ns(msg.header), received, time.monotonic()))
+        self._dispatch(self.sync.add_image(side, stamp_ns(msg.header), received, time.monotonic_ns()))
 
     def _on_info(self, side: Side, msg: CameraInfo) -> None:
         self.stats.add("infos_in")
-        self._dispatch(self.sync.add_info(side, stamp_ns(msg.header), msg, time.monotonic()))
+        self._dispatch(self.sync.add_info(side, stamp_ns(msg.header), msg, time.monotonic_ns()))
 
     def _on_hold_timer(self) -> None:
-        self._dispatch(self.sync.poll(time.monotonic()))
+        self._dispatch(self.sync.poll(time.monotonic_ns()))
 
     def _on_message_lost(self, info: QoSMessageLostInfo) -> None:
         self.stats.add("lost_in_transport", int(info.total_count_change))
@@ -204,14 +199,11 @@ class StereoDepthNode:
 
     def _camera(self, pair: MatchedPair[Received, CameraInfo]) -> StereoCamera | None:
         try:
-            camera = stereo_camera(pair.left_info, pair.right_info)
-            camera.check_size(pair.left.image.height, pair.left.image.width)
+            camera = pair_camera(pair, pair.left.image.height, pair.left.image.width)
         except CameraInfoError as exc:
             self._camera_state = CameraState(False, exc.reason)
-            self._once(f"camera:{exc.reason}", f"{exc.reason}: DisparityImage f and T are NaN, no depth or points2")
+            self._once(f"camera:{exc.kind}", f"{exc.reason}: DisparityImage f and T are NaN, no depth or points2")
             return None
-        if not pair.info_matched:
-            self._once("camera:unmatched", "camera_info stamps do not match the images': using each side's latest")
         self._camera_state = CameraState(True, "ok")
         return camera
 
@@ -313,7 +305,7 @@ class StereoDepthNode:
                 messages.append((self.pub_depth, depth_msg))
             if want["points2"]:
                 cloud, points = buffers.cloud(shape)
-                organised_points(depth, camera, ctx.left.colours(), out=points)
+                organised_points(depth, camera, ctx.left.array(), out=points)
                 cloud.header = header
                 messages.append((self.pub_points, cloud))
         if want["disparity"]:  # after depth: masking writes into the adjusted map

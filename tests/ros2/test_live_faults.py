@@ -12,8 +12,8 @@ from typing import Any
 
 import numpy as np
 
+from cfnet_recordings.images import decode
 from service.ros2.cloud import unpack_points
-from service.ros2.conversions import decode
 from tests.ros2.graph import CX, CY, FX, T0, B, H, Live, W
 from tests.ros2.support import NodeProcess, camera_infos, compressed_message, float_map, image_message, wait_for
 from tests.service.helpers import encode, random_pair
