@@ -51,7 +51,10 @@ class Item:
 
     name: str
     frame: Frame
+    #: a bag's pair (cfnet_recordings.StereoPair), and the f (px) and T (m) its output bag gets
     bag_pair: Any = None
+    focal_px: float | None = None
+    baseline_m: float | None = None
 
 
 @dataclass
@@ -119,8 +122,8 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--bag", type=Path, help="a rosbag2 (SQLite or MCAP) to read the pairs from")
     p.add_argument("--left-topic", help="left sensor_msgs/Image or CompressedImage topic")
     p.add_argument("--right-topic", help="right image topic")
-    p.add_argument("--left-info-topic", help="left CameraInfo (focal length)")
-    p.add_argument("--right-info-topic", help="right CameraInfo (baseline from P)")
+    p.add_argument("--left-info-topic", help="left CameraInfo (with --right-info-topic: the camera from their P)")
+    p.add_argument("--right-info-topic", help="right CameraInfo")
     p.add_argument(
         "--max-dt-ms", type=float, default=5.0,
         help="largest stamp difference of a left/right pair, and of an image and its CameraInfo (default 5)",
@@ -141,6 +144,8 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         p.error("--bag needs --left-topic and --right-topic")
     if args.output_bag is not None and args.bag is None:
         p.error("--output-bag needs --bag")
+    if (args.left_info_topic is None) != (args.right_info_topic is None):
+        p.error("--left-info-topic and --right-info-topic go together (the camera needs both P matrices)")
     args.formats = tuple(f for f in args.formats.split(",") if f)
     if not set(args.formats) <= set(FORMATS):
         p.error(f"--formats: choose from {','.join(FORMATS)}")
@@ -187,20 +192,19 @@ def _frame(args: argparse.Namespace, left: Any, right: Any, name: str, focal: An
 
 def _items(args: argparse.Namespace) -> tuple[Iterator[Item], int | None]:
     if args.bag is not None:
-        from service.client.bag import read_stereo_pairs
+        from cfnet_recordings.bag import BAG_SYNC, read_stereo_pairs
+        from cfnet_recordings.pairing import SyncConfig
 
+        sync = SyncConfig(
+            approximate=True, slop_s=args.max_dt_ms / 1e3, queue_size=BAG_SYNC.queue_size,
+            camera_info_wait_s=args.info_wait_s,
+        )  # fmt: skip
+        with_infos = args.left_info_topic is not None
         pairs = read_stereo_pairs(
-            args.bag,
-            args.left_topic,
-            args.right_topic,
-            args.left_info_topic,
-            args.right_info_topic,
-            max_dt_s=args.max_dt_ms / 1e3,
-            info_wait_s=args.info_wait_s,
-        )
-        if (args.focal_px is None and args.left_info_topic is None) or (
-            args.baseline_m is None and args.right_info_topic is None
-        ):
+            args.bag, args.left_topic, args.right_topic, left_info_topic=args.left_info_topic,
+            right_info_topic=args.right_info_topic, camera_info=with_infos, sync=sync,
+        )  # fmt: skip
+        if not with_infos and (args.focal_px is None or args.baseline_m is None):
             logger.warning(
                 "no --left-info-topic/--right-info-topic (or --focal-px/--baseline-m): f and T are unknown, "
                 "written as NaN in the output bag, and no depth is computed"
@@ -208,13 +212,13 @@ def _items(args: argparse.Namespace) -> tuple[Iterator[Item], int | None]:
 
         def from_bag() -> Iterator[Item]:
             for pair in pairs:
-                if args.focal_px is not None:
-                    pair.focal_px = args.focal_px
-                if args.baseline_m is not None:
-                    pair.baseline_m = args.baseline_m
-                known = pair.focal_px is not None and pair.baseline_m is not None
-                focal, baseline = (pair.focal_px, pair.baseline_m) if known else (None, None)
-                yield Item(pair.name, _frame(args, pair.left, pair.right, pair.name, focal, baseline), pair)
+                # --focal-px / --baseline-m stand for the camera's f and T; the service gets both or none
+                camera = pair.camera
+                focal = args.focal_px if args.focal_px is not None else camera.fx if camera else None
+                baseline = args.baseline_m if args.baseline_m is not None else camera.baseline_m if camera else None
+                sent = (focal, baseline) if focal is not None and baseline is not None else (None, None)
+                frame = _frame(args, pair.left.payload, pair.right.payload, pair.name, *sent)
+                yield Item(pair.name, frame, pair, focal, baseline)
 
         return from_bag(), None
     files = find_pairs(list(args.inputs))
@@ -332,7 +336,9 @@ async def run(args: argparse.Namespace) -> Summary:
                 if args.out is not None:
                     await asyncio.to_thread(write_outputs, args.out, item.name, result, item.frame.left, args.formats)
                 if bag_writer is not None:
-                    await loop.run_in_executor(bag_thread, bag_writer.write, item.bag_pair, result)
+                    await loop.run_in_executor(
+                        bag_thread, bag_writer.write, item.bag_pair, result, item.focal_px, item.baseline_m
+                    )
                 line = f"{item.name}: ok {latency * 1e3:.1f} ms (batch {result.metadata.get('batch_size', '?')})"
             elif result.status == "skipped":
                 summary.skipped += 1

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import logging
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -14,10 +13,11 @@ import numpy as np
 import pytest
 from PIL import Image
 from rosbags.highlevel import AnyReader
-from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.rosbag2 import StoragePlugin
 from rosbags.typesys import Stores, get_typestore
 
 from service.client import Frame, HttpStereoClient, StereoClient
+from tests.recordings.support import LEFT, LEFT_INFO, RIGHT, RIGHT_INFO, STAMP0, write_stereo_bag
 from tests.service.fakes import fake_server, pair
 from tests.service.helpers import REPO, ServiceProcess, encode
 
@@ -101,74 +101,6 @@ def test_cli_one_pair_and_name_suffix_folder(server: ServiceProcess, tmp_path: P
     assert done.returncode == 1 and "b: error INVALID_ARGUMENT bad_image" in done.stdout, done.stdout
 
 
-LEFT, RIGHT = "/stereo/left/image_rect", "/stereo/right/image_rect"
-LEFT_INFO, RIGHT_INFO = "/stereo/left/camera_info", "/stereo/right/camera_info"
-STAMP0 = 1_700_000_000_000_000_000
-
-
-def _write_bag(
-    path: Path,
-    storage: StoragePlugin,
-    stamps: list[int],
-    focal: float | list[float],
-    baseline: float,
-    infos: str | None = "after",
-    without_info: frozenset[int] = frozenset(),
-    info_offset_ns: int = 0,
-    cx_right: float = 64.0,
-) -> None:
-    """A stereo bag as a camera driver writes one: per frame the left and right image (the right
-    stamped up to 1 µs·i later) and, unless ``infos`` is None, each camera's CameraInfo at its
-    image's stamp (+ ``info_offset_ns``), ``"before"`` or ``"after"`` the images; no info for
-    frames in ``without_info``.
-    ``focal`` may change per frame (a zoom), to show each pair gets the info of its own stamp;
-    the left principal point is at x = 64 px, the right one at ``cx_right``."""
-    store = get_typestore(Stores.ROS2_HUMBLE)
-    t = store.types
-    focals = focal if isinstance(focal, list) else [focal] * len(stamps)
-    topics = [(LEFT, "sensor_msgs/msg/Image"), (RIGHT, "sensor_msgs/msg/Image")]
-    if infos is not None:
-        topics += [(LEFT_INFO, "sensor_msgs/msg/CameraInfo"), (RIGHT_INFO, "sensor_msgs/msg/CameraInfo")]
-    with Writer(path, version=9, storage_plugin=storage) as writer:
-        conns = {topic: writer.add_connection(topic, msgtype, typestore=store) for topic, msgtype in topics}
-
-        def header(ns: int, frame: str) -> Any:
-            stamp = t["builtin_interfaces/msg/Time"](sec=ns // 10**9, nanosec=ns % 10**9)
-            return t["std_msgs/msg/Header"](stamp=stamp, frame_id=frame)
-
-        def info(side: str, ns: int, f: float) -> tuple[str, int, bytes]:
-            tx = 0.0 if side == "left" else -f * baseline
-            cx = 64.0 if side == "left" else cx_right
-            message = t["sensor_msgs/msg/CameraInfo"](
-                header=header(ns, f"{side}_optical"), height=64, width=128,
-                distortion_model="plumb_bob", d=np.zeros(5), k=np.array([f, 0, cx, 0, f, 32, 0, 0, 1.0]),
-                r=np.eye(3).ravel(), p=np.array([f, 0, cx, tx, 0, f, 32, 0, 0, 0, 1.0, 0]),
-                binning_x=0, binning_y=0,
-                roi=t["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False),
-            )  # fmt: skip
-            return f"/stereo/{side}/camera_info", ns, store.serialize_cdr(message, "sensor_msgs/msg/CameraInfo")
-
-        for i, ns in enumerate(stamps):
-            left, right = pair(300 + i)
-            messages = []
-            for side, image, offset in (("left", left, 0), ("right", right[:, :, ::-1], 1000 * i)):
-                msg = t["sensor_msgs/msg/Image"](
-                    header=header(ns + offset, f"{side}_optical"), height=64, width=128,
-                    encoding="rgb8" if side == "left" else "bgr8", is_bigendian=0, step=128 * 3,
-                    data=np.ascontiguousarray(image).ravel(),
-                )  # fmt: skip
-                messages.append((f"/stereo/{side}/image_rect", ns + offset, store.serialize_cdr(msg, msg.__msgtype__)))
-            if infos is not None and i not in without_info:
-                side_infos = [
-                    info("left", ns + info_offset_ns, focals[i]),
-                    info("right", ns + 1000 * i + info_offset_ns, focals[i]),
-                ]
-                messages = side_infos + messages if infos == "before" else messages + side_infos
-            for k, (topic, _, data) in enumerate(messages):
-                # the recorder's log time: when the message arrived (infos "after": later)
-                writer.write(conns[topic], ns + 100 * k, data)
-
-
 def _read_bag(path: Path) -> dict[str, list[tuple[int, Any]]]:
     store = get_typestore(Stores.ROS2_HUMBLE)
     got: dict[str, list[tuple[int, Any]]] = {}
@@ -190,7 +122,7 @@ def test_cli_streams_a_bag_into_a_disparity_bag(server: ServiceProcess, tmp_path
     DisparityImage, the first included, carries that frame's f and T."""
     stamps = [STAMP0 + i * 100_000_000 for i in range(3)]
     focals = [720.0, 700.0, 680.0]
-    _write_bag(tmp_path / "run", storage, stamps, focal=focals, baseline=0.54, infos="after")
+    write_stereo_bag(tmp_path / "run", storage, stamps, focal=focals, baseline=0.54, infos="after")
     out_bag = tmp_path / "run_depth"
     done = _bag_cli(
         server, tmp_path / "run", out_bag, "--left-info-topic", LEFT_INFO, "--right-info-topic", RIGHT_INFO,
@@ -220,7 +152,7 @@ def test_cli_bag_without_camera_info_warns_and_writes_nan(server: ServiceProcess
     """No CameraInfo topic at all: a warning, the disparity maps still written, f and T NaN
     (unknown) instead of 0; --focal-px/--baseline-m fill them in."""
     stamps = [STAMP0 + i * 100_000_000 for i in range(2)]
-    _write_bag(tmp_path / "run", StoragePlugin.MCAP, stamps, focal=720.0, baseline=0.54, infos=None)
+    write_stereo_bag(tmp_path / "run", StoragePlugin.MCAP, stamps, focal=720.0, baseline=0.54, infos=None)
     done = _bag_cli(server, tmp_path / "run", tmp_path / "out1")
     assert done.returncode == 0, done.stdout + done.stderr
     assert "f and T are unknown, written as NaN" in done.stderr, done.stderr
@@ -236,40 +168,12 @@ def test_cli_bag_without_camera_info_warns_and_writes_nan(server: ServiceProcess
         assert disparity.f == pytest.approx(650.0) and disparity.t == pytest.approx(0.3)
 
 
-def test_bag_pairs_wait_for_their_own_camera_info(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
-    """read_stereo_pairs: infos after the images, a frame whose info never comes (warned, None),
-    and the nearest info within --max-dt-ms rather than the latest one."""
-    from service.client.bag import read_stereo_pairs
-
-    stamps = [STAMP0 + i * 100_000_000 for i in range(4)]
-    focals = [720.0, 710.0, 700.0, 690.0]
-    _write_bag(tmp_path / "run", StoragePlugin.MCAP, stamps, focals, 0.54, infos="after", without_info=frozenset({1}))
-    with caplog.at_level(logging.WARNING, logger="service.client.bag"):
-        got = list(read_stereo_pairs(tmp_path / "run", LEFT, RIGHT, LEFT_INFO, RIGHT_INFO, max_dt_s=0.005))
-    assert [p.stamp_ns for p in got] == stamps
-    assert [p.focal_px for p in got] == [720.0, None, 700.0, 690.0]
-    assert [p.baseline_m for p in got] == [pytest.approx(0.54), None, pytest.approx(0.54), pytest.approx(0.54)]
-    warned = [r.getMessage() for r in caplog.records]
-    assert any(f"pair {stamps[1]:019d} has no {LEFT_INFO} within 5 ms" in m for m in warned), warned
-    assert any("1 of 4 pair(s) had no CameraInfo" in m for m in warned), warned
-    # the nearest info within the window, not the latest one: infos 2 ms after their images
-    _write_bag(tmp_path / "late", StoragePlugin.SQLITE3, stamps, focals, 0.54, infos="after", info_offset_ns=2_000_000)
-    got = list(read_stereo_pairs(tmp_path / "late", LEFT, RIGHT, LEFT_INFO, RIGHT_INFO, max_dt_s=0.005))
-    assert [p.focal_px for p in got] == focals
-    # 2 ms is outside a 1 ms window: every pair is warned about and has no f/T
-    caplog.clear()
-    with caplog.at_level(logging.WARNING, logger="service.client.bag"):
-        got = list(read_stereo_pairs(tmp_path / "late", LEFT, RIGHT, LEFT_INFO, RIGHT_INFO, max_dt_s=0.001))
-    assert [(p.focal_px, p.baseline_m) for p in got] == [(None, None)] * 4
-    assert any("4 of 4 pair(s) had no CameraInfo" in r.getMessage() for r in caplog.records)
-
-
 def test_cli_bag_disparity_follows_the_node_conventions(server: ServiceProcess, tmp_path: Path) -> None:
     """A rig whose principal points differ (cx_l - cx_r = -7.5 px): the output bag's
     DisparityImage is the service's map minus cx_l - cx_r, its range shifted the same way and
     delta_d the float32 step over it, as the ROS 2 node publishes it (stereo_msgs' convention)."""
     stamps = [STAMP0 + i * 100_000_000 for i in range(2)]
-    _write_bag(tmp_path / "run", StoragePlugin.MCAP, stamps, focal=700.0, baseline=0.54, cx_right=71.5)
+    write_stereo_bag(tmp_path / "run", StoragePlugin.MCAP, stamps, focal=700.0, baseline=0.54, cx_right=71.5)
     done = _bag_cli(server, tmp_path / "run", tmp_path / "out", "--left-info-topic", LEFT_INFO,
                     "--right-info-topic", RIGHT_INFO)  # fmt: skip
     assert done.returncode == 0, done.stdout + done.stderr
@@ -290,61 +194,11 @@ def test_cli_bag_disparity_follows_the_node_conventions(server: ServiceProcess, 
     assert np.array_equal(d, pair(300)[0][..., 0].astype(np.float32))
 
 
-def test_bag_pairs_carry_the_principal_point_offset(tmp_path: Path) -> None:
-    from service.client.bag import read_stereo_pairs
-
-    stamps = [STAMP0 + i * 100_000_000 for i in range(3)]
-    _write_bag(tmp_path / "run", StoragePlugin.SQLITE3, stamps, 700.0, 0.54, without_info=frozenset({1}), cx_right=60.0)
-    got = list(read_stereo_pairs(tmp_path / "run", LEFT, RIGHT, LEFT_INFO, RIGHT_INFO))
-    assert [p.doffs for p in got] == [4.0, 0.0, 4.0]  # unknown camera (no CameraInfo): no shift
-    got = list(read_stereo_pairs(tmp_path / "run", LEFT, RIGHT))
-    assert [p.doffs for p in got] == [0.0] * 3
-
-
-@pytest.mark.parametrize("storage", [StoragePlugin.MCAP, StoragePlugin.SQLITE3])
-def test_a_rosbag2_folder_named_dot_bag_is_read(tmp_path: Path, storage: StoragePlugin) -> None:
-    """rosbags takes every path ending in .bag for a ROS 1 bag file; the client tells a rosbag2
-    recording by its metadata.yaml, whatever the folder's name."""
-    from service.client.bag import read_stereo_pairs
-
-    stamps = [STAMP0 + i * 100_000_000 for i in range(2)]
-    _write_bag(tmp_path / "run.bag", storage, stamps, 700.0, 0.54)
-    got = list(read_stereo_pairs(tmp_path / "run.bag", LEFT, RIGHT, LEFT_INFO, RIGHT_INFO))
-    assert [p.stamp_ns for p in got] == stamps and [p.focal_px for p in got] == [700.0, 700.0]
-    assert np.array_equal(got[0].left, pair(300)[0])
-
-
-def test_bags_that_cannot_be_read_say_why(tmp_path: Path) -> None:
-    from service.client.bag import BagError, read_stereo_pairs
-
-    def error(path: Path) -> str:
-        with pytest.raises(BagError) as caught:
-            list(read_stereo_pairs(path, LEFT, RIGHT))
-        assert isinstance(caught.value, ValueError)
-        return str(caught.value)
-
-    stamps = [STAMP0]
-    _write_bag(tmp_path / "run", StoragePlugin.MCAP, stamps, 700.0, 0.54)
-    (mcap,) = (tmp_path / "run").glob("*.mcap")
-    assert "one file of a rosbag2 recording: give its folder" in error(mcap)
-    (tmp_path / "run" / "metadata.yaml").unlink()
-    message = error(tmp_path / "run")
-    assert "without metadata.yaml" in message and mcap.name in message and "ros2 bag reindex" in message
-    (tmp_path / "empty").mkdir()
-    assert "a folder without metadata.yaml, not a rosbag2 recording" in error(tmp_path / "empty")
-    assert "no such bag" in error(tmp_path / "missing")
-    (tmp_path / "broken").mkdir()
-    (tmp_path / "broken" / "metadata.yaml").write_text("rosbag2_bagfile_information: {version: 9}\n")
-    assert "not a readable bag" in error(tmp_path / "broken")
-    (tmp_path / "ros1.bag").write_bytes(b"#ROSBAG V2.0\n truncated")
-    assert "not a readable bag" in error(tmp_path / "ros1.bag")
-
-
 @pytest.mark.parametrize("transport", ["grpc-stream", "grpc-unary"])
 def test_cli_reports_a_bag_it_cannot_read_and_exits_2(server: ServiceProcess, tmp_path: Path, transport: str) -> None:
     """The reader's own error and exit status 2, not grpc.aio's bare CancelledError (the stream
     is cancelled when its request iterator fails) and exit 1."""
-    _write_bag(tmp_path / "run", StoragePlugin.MCAP, [STAMP0], 700.0, 0.54)
+    write_stereo_bag(tmp_path / "run", StoragePlugin.MCAP, [STAMP0], 700.0, 0.54)
     done = cli(server, "--bag", str(tmp_path / "run"), "--left-topic", "/nope", "--right-topic", RIGHT,
                "--transport", transport)  # fmt: skip
     assert done.returncode == 2, done.stdout + done.stderr
