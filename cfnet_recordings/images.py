@@ -6,7 +6,7 @@ function reads rclpy's messages on a live topic and rosbags' from a recording, a
 service the same arrays. ``sensor_msgs/Image`` gives uint8 (H, W, 3) RGB or (H, W) gray;
 16-bit images keep their top 8 bits. ``CompressedImage`` is kept as its encoded bytes (the
 service decodes PNG and JPEG); only its header is read for its size, and the pixels are decoded
-only when asked for (:meth:`CameraImage.array`).
+only when asked for (:meth:`CameraImage.array`). ``8UC3`` is taken as BGR (:data:`BGR_ORDERED`).
 """
 
 from __future__ import annotations
@@ -31,6 +31,11 @@ ENCODINGS: dict[str, tuple[int, int]] = {
     "mono16": (1, 2),
     "16UC1": (1, 2),
 }
+
+
+#: Encodings without a colour order of their own that are taken as BGR: OpenCV's convention
+#: (cv_bridge writes a BGR cv::Mat as 8UC3), which most sources of an 8UC3 image follow.
+BGR_ORDERED = frozenset({"8UC3"})
 
 
 class UnusableEncodingError(ValueError):
@@ -114,7 +119,7 @@ def image_array(msg: Any) -> np.ndarray:
     pixels = rows.reshape(height, width, channels)
     if channels == 1:
         return np.ascontiguousarray(pixels[:, :, 0])
-    if encoding.startswith("bgr"):
+    if encoding.startswith("bgr") or encoding in BGR_ORDERED:
         return pixels[:, :, 2::-1].copy()  # BGR(A) -> RGB in one copy
     return np.ascontiguousarray(pixels[:, :, :3])
 

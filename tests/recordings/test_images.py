@@ -29,6 +29,7 @@ def image_msg(pixels: np.ndarray, encoding: str, bigendian: bool = False, **over
         ("bgr8", lambda rng: rng.integers(0, 256, (6, 7, 3), dtype=np.uint8)),
         ("rgba8", lambda rng: rng.integers(0, 256, (6, 7, 4), dtype=np.uint8)),
         ("bgra8", lambda rng: rng.integers(0, 256, (6, 7, 4), dtype=np.uint8)),
+        ("8UC3", lambda rng: rng.integers(0, 256, (6, 7, 3), dtype=np.uint8)),  # OpenCV's: BGR
         ("mono8", lambda rng: rng.integers(0, 256, (6, 7), dtype=np.uint8)),
         ("mono16", lambda rng: rng.integers(0, 65536, (6, 7), dtype=np.uint16)),
     ],
@@ -40,7 +41,7 @@ def test_images_convert_to_rgb_or_gray(encoding: str, make: Any, bigendian: bool
     assert got.dtype == np.uint8 and got.flags.c_contiguous
     if encoding == "mono16":
         expected = (pixels >> 8).astype(np.uint8)
-    elif encoding.startswith("bgr"):
+    elif encoding.startswith("bgr") or encoding == "8UC3":
         expected = pixels[:, :, [2, 1, 0]]
     else:
         expected = pixels[..., :3] if pixels.ndim == 3 else pixels
