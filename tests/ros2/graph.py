@@ -49,10 +49,12 @@ class Live:
         self.service.wait_ready()
         self.proxy.set_upstream(self.service.grpc_port)
 
-    def node(self, namespace: str, **parameters: Any) -> NodeProcess:
+    def node(self, namespace: str, remaps: dict[str, str] | None = None, extra: tuple[str, ...] = (),
+             **parameters: Any) -> NodeProcess:  # fmt: skip
         """``python -m service.ros2`` in ``namespace``, plaintext to the proxy, fast diagnostics."""
         params = {"target": self.proxy.target, "plaintext": True, "diagnostics_period": 0.2, **parameters}
-        node = NodeProcess(namespace, params, self.env, self.tmp / f"node{len(self.nodes)}.log")
+        log = self.tmp / f"node{len(self.nodes)}.log"
+        node = NodeProcess(namespace, params, self.env, log, remaps=remaps, extra=extra)
         self.nodes.append(node)
         return node
 
@@ -75,7 +77,7 @@ class Live:
         def check() -> bool:
             status = self.status(node)
             inputs = [k for k in status if k.startswith("publishers_")]
-            outputs = [f"subscribers_{name}" for name in cam.received]
+            outputs = [f"subscribers_{name.replace('/', '_')}" for name in cam.received]
             return (
                 node.alive() and cam.matched() and status.get("connection") == "connected" and len(inputs) == 4
                 and all(int(status[k]) > 0 for k in inputs) and all(int(status.get(k, "0")) > 0 for k in outputs)

@@ -26,6 +26,10 @@ from tests.service.helpers import REPO
 HERE = Path(__file__).resolve().parent
 FASTDDS_XML = HERE / "fastdds_loopback.xml"
 OUTPUTS = ("disparity", "uncertainty", "depth", "points2")
+#: Every output the node publishes (the four above and depth's siblings).
+ALL_OUTPUTS = ("disparity", "uncertainty", "depth", "depth/camera_info", "depth_uncertainty", "points2")
+#: The checkout whose node the tests run (CFNET_TEST_NODE_REPO: another one's, to compare).
+NODE_REPO = Path(os.environ.get("CFNET_TEST_NODE_REPO") or REPO).resolve()
 #: Where a status of the node under test shows in /diagnostics (see service.ros2.node).
 STATUS_SUFFIX = ": stereo depth"
 
@@ -141,6 +145,18 @@ def float_map(image_msg: Any) -> np.ndarray:
     return np.frombuffer(bytes(image_msg.data), dtype=dtype).reshape(image_msg.height, image_msg.width)
 
 
+def disparity_of(network: np.ndarray, doffs: float = 0.0, focal_baseline: float | None = None) -> np.ndarray:
+    """The DisparityImage the node publishes for the network's map (px): minus ``doffs``
+    (cx_l - cx_r), the pixels that are no measurement (d <= 0 before or after the shift, or, with
+    ``f·T`` known, a depth that overflows float32) set to min_disparity - 1."""
+    shifted = network if doffs == 0 else (network - np.float32(doffs)).astype(np.float32)
+    measured = (network > 0) & (shifted > 0)
+    if focal_baseline is not None:
+        with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
+            measured &= np.isfinite(np.float32(focal_baseline) / shifted)
+    return np.where(measured, shifted, np.float32(-doffs - 1.0))
+
+
 def stamp_of(msg: Any) -> int:
     return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
 
@@ -181,6 +197,7 @@ class Harness:
                 values = {kv.key: kv.value for kv in status.values}
                 values["_level"] = str(status.level[0] if isinstance(status.level, bytes) else status.level)
                 values["_message"] = status.message
+                values["_stamp_ns"] = str(stamp_of(msg))
                 self.statuses[status.name] = values
 
     def status(self, node_name: str) -> dict[str, str]:
@@ -188,8 +205,66 @@ class Harness:
         with self.lock:
             return dict(self.statuses.get(node_name + STATUS_SUFFIX, {}))
 
-    def camera(self, namespace: str, transport: str = "raw", outputs: Sequence[str] = OUTPUTS) -> Camera:
-        return Camera(self, namespace, transport, outputs)
+    def camera(self, namespace: str, transport: str = "raw", outputs: Sequence[str] = OUTPUTS,
+               image_topics: Mapping[str, str] | None = None) -> Camera:  # fmt: skip
+        return Camera(self, namespace, transport, outputs, image_topics)
+
+    def call(self, srv_type: Any, name: str, request: Any, timeout: float = 60.0) -> Any:
+        """The response of service ``name`` (a node's parameter or lifecycle service)."""
+        client = self.node.create_client(srv_type, name)
+        try:
+            wait_for(lambda: client.service_is_ready(), timeout, f"no service {name}")
+            future = client.call_async(request)
+            done = threading.Event()
+            future.add_done_callback(lambda _: done.set())
+            assert done.wait(timeout), f"{name}: no response in {timeout:.0f} s"
+            return future.result()
+        finally:
+            self.node.destroy_client(client)
+
+    def set_parameters(self, fqn: str, **values: Any) -> list[Any]:
+        """``ros2 param set``: the SetParametersResult of each value, in order."""
+        from rcl_interfaces.srv import SetParameters
+        from rclpy.parameter import Parameter
+
+        messages = [Parameter(k, value=v).to_parameter_msg() for k, v in values.items()]
+        request = SetParameters.Request(parameters=messages)
+        return list(self.call(SetParameters, f"{fqn}/set_parameters", request).results)
+
+    def get_parameters(self, fqn: str, *names: str) -> dict[str, Any]:
+        """``ros2 param get``: the values of ``names``."""
+        from rcl_interfaces.srv import GetParameters
+        from rclpy.parameter import parameter_value_to_python
+
+        response = self.call(GetParameters, f"{fqn}/get_parameters", GetParameters.Request(names=list(names)))
+        return {n: parameter_value_to_python(v) for n, v in zip(names, response.values, strict=True)}
+
+    def list_parameters(self, fqn: str) -> list[str]:
+        from rcl_interfaces.srv import ListParameters
+
+        return sorted(self.call(ListParameters, f"{fqn}/list_parameters", ListParameters.Request()).result.names)
+
+    def lifecycle_state(self, fqn: str) -> str:
+        """``ros2 lifecycle get``: the node's state label (unconfigured, inactive, active, finalized)."""
+        from lifecycle_msgs.srv import GetState
+
+        return str(self.call(GetState, f"{fqn}/get_state", GetState.Request()).current_state.label)
+
+    def change_state(self, fqn: str, transition: str) -> bool:
+        """``ros2 lifecycle set``: whether ``transition`` (configure, activate, deactivate, cleanup,
+        shutdown) succeeded."""
+        from lifecycle_msgs.msg import Transition
+        from lifecycle_msgs.srv import ChangeState
+
+        if transition == "shutdown":
+            ids = {"unconfigured": Transition.TRANSITION_UNCONFIGURED_SHUTDOWN,
+                   "inactive": Transition.TRANSITION_INACTIVE_SHUTDOWN,
+                   "active": Transition.TRANSITION_ACTIVE_SHUTDOWN}  # fmt: skip
+            transition_id = ids[self.lifecycle_state(fqn)]
+        else:
+            transition_id = getattr(Transition, f"TRANSITION_{transition.upper()}")
+        request = ChangeState.Request(transition=Transition(id=transition_id))
+        return bool(self.call(ChangeState, f"{fqn}/change_state", request).success)
 
     def close(self) -> None:
         self.executor.shutdown(timeout_sec=5)
@@ -199,39 +274,94 @@ class Harness:
 
 
 class Camera:
-    """A stereo camera's topics in ``namespace`` (what a driver publishes) and recorders of the
-    node's outputs there, keyed by the header stamp (ns)."""
+    """A stereo camera's topics (what a driver publishes: ``<namespace>/left/image_rect`` and
+    ``left/camera_info`` beside it, or the image topics of ``image_topics``) and recorders of
+    the node's outputs in ``namespace``, keyed by the header stamp (ns)."""
 
-    def __init__(self, harness: Harness, namespace: str, transport: str, outputs: Sequence[str]) -> None:
+    def __init__(self, harness: Harness, namespace: str, transport: str, outputs: Sequence[str],
+                 image_topics: Mapping[str, str] | None = None) -> None:  # fmt: skip
         from rclpy.qos import QoSProfile, ReliabilityPolicy
-        from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
-        from stereo_msgs.msg import DisparityImage
+        from sensor_msgs.msg import CameraInfo, CompressedImage, Image
+
+        from cfnet_recordings.topics import camera_info_topic
 
         self.harness, self.namespace = harness, namespace.rstrip("/")
         node = harness.node
         suffix, image_type = ("/compressed", CompressedImage) if transport == "compressed" else ("", Image)
+        topics = image_topics or {s: f"{self.namespace}/{s}/image_rect" for s in ("left", "right")}
         # Reliable publishers, as many drivers' (a best-effort reader still matches them).
         qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-        self.images = {
-            s: node.create_publisher(image_type, f"{self.namespace}/{s}/image_rect{suffix}", qos)
-            for s in ("left", "right")
-        }
-        self.infos = {
-            s: node.create_publisher(CameraInfo, f"{self.namespace}/{s}/camera_info", qos) for s in ("left", "right")
-        }
-        types = {"disparity": DisparityImage, "uncertainty": Image, "depth": Image, "points2": PointCloud2}
-        self.received: dict[str, dict[int, Any]] = {name: {} for name in outputs}
-        self.subscriptions = []
-        out_qos = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
+        sides = ("left", "right")
+        self.images = {s: node.create_publisher(image_type, f"{topics[s]}{suffix}", qos) for s in sides}
+        self.infos = {s: node.create_publisher(CameraInfo, camera_info_topic(topics[s]), qos) for s in sides}
+        self.received: dict[str, dict[int, Any]] = {}
+        #: when each output arrived (time.perf_counter of the recorder's callback), by stamp
+        self.arrived: dict[str, dict[int, float]] = {}
+        self.recorders: dict[str, Any] = {}
+        self._arrival = threading.Condition(harness.lock)
+        #: depth_status messages (record_status): (arrival, level, cause, message)
+        self.statuses: list[tuple[float, int, str, str]] = []
+        self._status_seen = 0
         for name in outputs:
-            self.subscriptions.append(
-                node.create_subscription(types[name], f"{self.namespace}/{name}", self._recorder(name), out_qos)
-            )
+            self.record(name)
+
+    @property
+    def subscriptions(self) -> list[Any]:
+        return list(self.recorders.values())
+
+    def record(self, name: str, qos: Any = None) -> None:
+        """Subscribe to output ``name`` (reliable, depth 50, unless ``qos``) and keep what comes."""
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+        from stereo_msgs.msg import DisparityImage
+
+        types = {"disparity": DisparityImage, "uncertainty": Image, "depth": Image, "depth/camera_info": CameraInfo,
+                 "depth_uncertainty": Image, "points2": PointCloud2}  # fmt: skip
+        with self.harness.lock:
+            self.received.setdefault(name, {})
+            self.arrived.setdefault(name, {})
+        qos = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE) if qos is None else qos
+        self.recorders[name] = self.harness.node.create_subscription(
+            types[name], f"{self.namespace}/{name}", self._recorder(name), qos
+        )
+
+    def record_status(self) -> None:
+        """Subscribe to the node's latched ``depth_status`` (transient local: the current one at once)."""
+        from diagnostic_msgs.msg import DiagnosticStatus
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+        def record(msg: Any) -> None:
+            values = {kv.key: kv.value for kv in msg.values}
+            with self._arrival:
+                self.statuses.append((time.perf_counter(), int(msg.level[0]), values.get("cause", ""), msg.message))
+                self._arrival.notify_all()
+
+        self.recorders["depth_status"] = self.harness.node.create_subscription(
+            DiagnosticStatus, f"{self.namespace}/depth_status", record, qos
+        )
+
+    def wait_status(self, cause: str, timeout: float = 60.0) -> tuple[float, int, str, str]:
+        """The first depth_status of ``cause`` (after those already taken): (arrival, level, cause, message)."""
+        with self._arrival:
+            if self._arrival.wait_for(lambda: any(s[2] == cause for s in self.statuses[self._status_seen :]), timeout):
+                for i in range(self._status_seen, len(self.statuses)):
+                    if self.statuses[i][2] == cause:
+                        self._status_seen = i + 1
+                        return self.statuses[i]
+        raise AssertionError(f"after {timeout:.0f} s: no depth_status {cause!r}; got {self.statuses}")
+
+    def stop_recording(self, name: str) -> None:
+        self.harness.node.destroy_subscription(self.recorders.pop(name))
 
     def _recorder(self, name: str) -> Callable[[Any], None]:
         def record(msg: Any) -> None:
-            with self.harness.lock:
+            now = time.perf_counter()  # the arrival itself, not when a waiting test looks
+            with self._arrival:
                 self.received[name][stamp_of(msg)] = msg
+                self.arrived[name].setdefault(stamp_of(msg), now)
+                self._arrival.notify_all()
 
         return record
 
@@ -259,7 +389,16 @@ class Camera:
             return self.received[name].get(stamp_ns)
 
     def wait(self, name: str, stamp_ns: int, timeout: float = 120.0) -> Any:
-        return wait_for(lambda: self.got(name, stamp_ns), timeout, f"no {self.namespace}/{name} stamped {stamp_ns}")
+        """Output ``name`` stamped ``stamp_ns``, as soon as it arrives (woken by the recorder)."""
+        with self._arrival:
+            if self._arrival.wait_for(lambda: stamp_ns in self.received[name], timeout):
+                return self.received[name][stamp_ns]
+        raise AssertionError(f"after {timeout:.0f} s: no {self.namespace}/{name} stamped {stamp_ns}")
+
+    def arrival(self, name: str, stamp_ns: int) -> float:
+        """When output ``name`` stamped ``stamp_ns`` arrived (time.perf_counter, this process)."""
+        with self.harness.lock:
+            return self.arrived[name][stamp_ns]
 
     def stamps(self, name: str) -> list[int]:
         with self.harness.lock:
@@ -267,19 +406,27 @@ class Camera:
 
     def matched(self) -> bool:
         """Whether this side sees the node: its inputs read by it, its outputs published to us."""
-        return all(p.get_subscription_count() > 0 for p in (*self.images.values(), *self.infos.values())) and all(
-            s.get_publisher_count() > 0 for s in self.subscriptions
-        )
+        return self.inputs_read() and all(s.get_publisher_count() > 0 for s in self.subscriptions)
+
+    def inputs_read(self) -> bool:
+        """Whether the node subscribes to all four camera topics."""
+        return all(p.get_subscription_count() > 0 for p in (*self.images.values(), *self.infos.values()))
+
+    def inputs_unread(self) -> bool:
+        """Whether nothing subscribes to any of the camera topics."""
+        return all(p.get_subscription_count() == 0 for p in (*self.images.values(), *self.infos.values()))
 
 
 # ----------------------------------------------------------------------------- the node under test
 
 
 class NodeProcess:
-    """``python -m service.ros2`` in ``namespace`` with ``parameters``; stopped with SIGINT."""
+    """``python -m service.ros2`` (of ``repo``) in ``namespace`` with ``parameters``, ``remaps``
+    and ``extra`` arguments; stopped with SIGINT."""
 
     def __init__(self, namespace: str, parameters: Mapping[str, Any], env: Mapping[str, str], log: Path,
-                 name: str = "cfnet_stereo") -> None:  # fmt: skip
+                 name: str = "cfnet_stereo", remaps: Mapping[str, str] | None = None,
+                 extra: Sequence[str] = (), repo: Path = NODE_REPO) -> None:  # fmt: skip
         self.namespace, self.name = namespace.rstrip("/"), name
         self.fqn = f"{self.namespace}/{name}"
         args = [
@@ -292,6 +439,9 @@ class NodeProcess:
             "-r",
             f"__node:={name}",
         ]
+        for source, target in (remaps or {}).items():
+            args += ["-r", f"{source}:={target}"]
+        args += list(extra)  # e.g. --params-file FILE, before the -p overrides that win over it
         for key, value in parameters.items():
             text = str(value).lower() if isinstance(value, bool) else str(value)
             args += ["-p", f"{key}:={text}"]
@@ -299,8 +449,8 @@ class NodeProcess:
         self._log = open(log, "wb")  # noqa: SIM115 - closed in stop()
         child_env = {k: v for k, v in os.environ.items() if k not in UNSET}
         child_env.update(env)
-        child_env["PYTHONPATH"] = str(REPO)
-        self.proc = subprocess.Popen(args, cwd=REPO, env=child_env, stdout=self._log, stderr=subprocess.STDOUT)
+        child_env["PYTHONPATH"] = str(repo)  # another checkout's node: a before/after on one machine
+        self.proc = subprocess.Popen(args, cwd=repo, env=child_env, stdout=self._log, stderr=subprocess.STDOUT)
 
     def log(self) -> str:
         return self.log_path.read_text(errors="replace")
@@ -347,12 +497,22 @@ class TcpProxy:
         self.upstream: int | None = None
         self._lock = threading.Lock()
         self._conns: list[socket.socket] = []
+        self._flowing = threading.Event()
+        self._flowing.set()
         self._thread = threading.Thread(target=self._accept, name="tcp-proxy", daemon=True)
         self._thread.start()
 
     @property
     def target(self) -> str:
         return f"127.0.0.1:{self.port}"
+
+    def hold(self, held: bool) -> None:
+        """Stop forwarding (the connections stay open, nothing passes: a service that accepts and
+        never answers), or forward again what waited."""
+        if held:
+            self._flowing.clear()
+        else:
+            self._flowing.set()
 
     def set_upstream(self, port: int | None) -> None:
         with self._lock:
@@ -380,7 +540,7 @@ class TcpProxy:
             with self._lock:
                 self._conns += [client, server]
             for a, b in ((client, server), (server, client)):
-                threading.Thread(target=_pump, args=(a, b), daemon=True).start()
+                threading.Thread(target=_pump, args=(a, b, self._flowing), daemon=True).start()
 
     def close(self) -> None:
         _close(self.sock)  # shutdown() wakes the thread blocked in accept(); close() alone does not
@@ -388,9 +548,10 @@ class TcpProxy:
         self._thread.join(timeout=10)
 
 
-def _pump(src: socket.socket, dst: socket.socket) -> None:
+def _pump(src: socket.socket, dst: socket.socket, flowing: threading.Event) -> None:
     try:
         while data := src.recv(1 << 16):
+            flowing.wait()
             dst.sendall(data)
     except OSError:
         pass
