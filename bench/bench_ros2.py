@@ -1,6 +1,7 @@
 """What the ROS 2 node adds per frame, against a service that answers at once.
 
     python bench/bench_ros2.py [--frames 100] [--repeat 3] [--height 480 --width 640] [--json out.json]
+    python bench/bench_ros2.py --before /tmp/main-checkout    # the same scenarios, that node's and this one's
 
 A stand-in service (this script with ``--fake-service``, its own process) answers every
 StreamPredict frame at once with precomputed 640×480 maps, so the service's own time is ~0. The
@@ -19,7 +20,9 @@ subscribes to the outputs. Per frame it reports:
   - **gRPC**: the client's thread (requests, answers, protobuf, grpc.aio) and gRPC's threads;
 
 * the node's stage wall times (p50 ms) and the round trip to the service;
-* end-to-end latency: the left image published -> the last output received here;
+* end-to-end latency: the left image published -> the last output received here, timed in the
+  recorder's own callback (the moment the subscriber has it; a waiting loop would add its own
+  polling), and what the node adds over the service's round trip (end to end minus round trip);
 * with a slow stand-in (``--slow-s``, 0.5 s), the executor's callbacks (p50/p90/max ms) while
   service calls are in flight: they never wait for the service.
 
@@ -27,7 +30,8 @@ Scenarios over Fast DDS shared memory (its default for local peers): disparity o
 uncertainty, all four outputs; and all four over UDP on loopback (the tests' profile). With
 ``--repeat N`` each runs N times and the table shows medians. Everything stays on 127.0.0.1
 (discovery by unicast to 127.0.0.1, no multicast) in a domain of its own. ``--node-repo`` runs
-another checkout's node (a before/after comparison on the same machine and load).
+another checkout's node instead; ``--before DIR`` runs every scenario with DIR's node and this
+checkout's, alternating (a before/after comparison on the same machine, load and bench).
 """
 
 from __future__ import annotations
@@ -50,7 +54,6 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-import tests.ros2.support as support  # noqa: E402
 from tests.ros2.support import (  # noqa: E402
     FASTDDS_XML,
     Harness,
@@ -187,9 +190,9 @@ def thread_cpu(pid: int) -> dict[int, tuple[str, float]]:
 
 
 def scenario(harness: Harness, env: dict[str, str], tmp: Path, name: str, target: str, outputs: tuple[str, ...],
-             frames: int, height: int, width: int) -> dict[str, Any]:  # fmt: skip
+             frames: int, height: int, width: int, repo: Path = REPO) -> dict[str, Any]:  # fmt: skip
     namespace = f"/bench/{name}"
-    node = NodeProcess(namespace, {"target": target, "plaintext": True}, env, tmp / f"{name}.log")
+    node = NodeProcess(namespace, {"target": target, "plaintext": True}, env, tmp / f"{name}.log", repo=repo)
     cam = harness.camera(namespace, outputs=outputs)
     try:
         wait_for(lambda: cam.matched() and harness.status(node.fqn).get("connection") == "connected", 120,
@@ -210,8 +213,8 @@ def scenario(harness: Harness, env: dict[str, str], tmp: Path, name: str, target
             cam.publish_pair(*images, infos)
             for topic in outputs:
                 cam.wait(topic, stamp_ns, timeout=60)
-            if i >= warmup:
-                latencies.append(time.perf_counter() - t0)
+            if i >= warmup:  # when the last output reached the recorder's callback
+                latencies.append(max(cam.arrival(topic, stamp_ns) for topic in outputs) - t0)
         end = snapshot(harness, node, warmup + frames)
         status = end["status"]
     finally:
@@ -231,6 +234,8 @@ def scenario(harness: Harness, env: dict[str, str], tmp: Path, name: str, target
     }  # fmt: skip
     for stage in ("convert", "outputs", "publish", "round_trip", "callback"):
         row[f"{stage}_p50_ms"] = float(status[f"{stage}_p50_ms"])
+    # what the node (and DDS on both sides) adds to the service's round trip
+    row["node_added_p50_ms"] = row["end_to_end_p50_ms"] - row["round_trip_p50_ms"]
     row["callback_max_ms"] = float(status["callback_max_ms"])
     # CPU ms per frame by thread: the executor (main) thread, the node's two worker threads
     # (their own counters), Fast DDS's and gRPC's threads (by name), the rest.
@@ -285,11 +290,12 @@ def median_row(rows: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def slow_service(harness: Harness, env: dict[str, str], tmp: Path, target: str, delay_s: float) -> dict[str, Any]:
+def slow_service(harness: Harness, env: dict[str, str], tmp: Path, target: str, delay_s: float,
+                 label: str = "", repo: Path = REPO) -> dict[str, Any]:  # fmt: skip
     """Pairs at 10 Hz for 4 s against a service that takes ``delay_s``: executor callback times."""
-    namespace = "/bench/slow"
+    namespace = f"/bench/{label}slow"
     node = NodeProcess(namespace, {"target": target, "plaintext": True, "diagnostics_period": 0.5}, env,
-                       tmp / "slow.log")  # fmt: skip
+                       tmp / f"{label}slow.log", repo=repo)  # fmt: skip
     cam = harness.camera(namespace, outputs=("disparity",))
     try:
         wait_for(lambda: cam.matched() and harness.status(node.fqn).get("connection") == "connected", 120,
@@ -330,6 +336,7 @@ def main() -> int:
     p.add_argument("--slow-s", type=float, default=0.5, help="the slow stand-in's answer time (0: skip)")
     p.add_argument("--no-udp", action="store_true", help="skip the UDP loopback scenario")
     p.add_argument("--node-repo", type=Path, help="run the node of this checkout (default: this one)")
+    p.add_argument("--before", type=Path, help="also run each scenario with this checkout's node, alternating")
     p.add_argument("--json", type=Path)
     p.add_argument("--fake-service", type=Path, help=argparse.SUPPRESS)
     p.add_argument("--delay-s", type=float, default=0.0, help=argparse.SUPPRESS)
@@ -337,13 +344,14 @@ def main() -> int:
     if args.fake_service is not None:
         asyncio.run(fake_service(args.fake_service, args.delay_s, args.height, args.width))
         return 0
-    if args.node_repo is not None:
-        support.REPO = args.node_repo.resolve()  # NodeProcess runs `python -m service.ros2` there
+    nodes = {"": (args.node_repo or REPO).resolve()}
+    if args.before is not None:
+        nodes = {"before_": args.before.resolve(), "after_": nodes[""]}
     tmp = Path(tempfile.mkdtemp(prefix="bench-ros2-"))
     (tmp / "shm.xml").write_text(SHM_XML)
     load_before = os.getloadavg()
     runs: dict[str, list[dict[str, Any]]] = {}
-    slow = None
+    slow: dict[str, dict[str, Any]] = {}
     stand_in = StandIn(tmp, 0.0, args.height, args.width)
     slow_in = StandIn(tmp, args.slow_s, args.height, args.width) if args.slow_s > 0 else None
     profiles = [("shm", tmp / "shm.xml")] + ([] if args.no_udp else [("udp", FASTDDS_XML)])
@@ -358,11 +366,13 @@ def main() -> int:
                 configs = CONFIGS if profile == "shm" else CONFIGS[-1:]
                 for k in range(args.repeat):
                     for config, outputs in configs:
-                        name = f"{profile}_{config}"
-                        row = scenario(harness, env, tmp, f"{name}_{k}", stand_in.target, outputs, *size)
-                        runs.setdefault(name, []).append({**row, "scenario": name})
+                        for label, repo in nodes.items():  # before and after back to back: the same load
+                            name = f"{label}{profile}_{config}"
+                            row = scenario(harness, env, tmp, f"{name}_{k}", stand_in.target, outputs, *size, repo=repo)
+                            runs.setdefault(name, []).append({**row, "scenario": name})
                 if profile == "shm" and slow_in is not None:
-                    slow = slow_service(harness, env, tmp, slow_in.target, args.slow_s)
+                    for label, repo in nodes.items():
+                        slow[label] = slow_service(harness, env, tmp, slow_in.target, args.slow_s, label, repo)
             finally:
                 harness.close()
     finally:
@@ -377,7 +387,7 @@ def main() -> int:
     print("CPU ms per frame: node = callbacks + outputs (the node's Python and numpy); rclpy/DDS = executor and "
           "take + publish + DDS threads; gRPC = client thread + gRPC threads")  # fmt: skip
     cols = ["scenario", "node_cpu_ms", "node_ms", "rclpy_dds_ms", "grpc_ms", "round_trip_p50_ms",
-            "end_to_end_p50_ms", "end_to_end_p90_ms"]  # fmt: skip
+            "end_to_end_p50_ms", "end_to_end_p90_ms", "node_added_p50_ms"]  # fmt: skip
     print(" | ".join(cols))
     for row in rows:
         print(" | ".join(row["scenario"] if c == "scenario" else f"{row[c]:.2f}" for c in cols))
@@ -385,13 +395,14 @@ def main() -> int:
         detail = ", ".join(f"{k} {v:.2f}" for k, v in row["cpu_ms"].items())
         print(f"{row['scenario']}: CPU ms per frame: {detail}; wall p50: convert {row['convert_p50_ms']:.2f}, "
               f"outputs {row['outputs_p50_ms']:.2f}, publish {row['publish_p50_ms']:.2f}")  # fmt: skip
-    if slow is not None:
-        print(f"slow service ({slow['service_s']} s a frame, 10 Hz camera): {slow['frames_in']} in, "
-              f"{slow['frames_out']} out, {slow['skipped']} skipped; executor callbacks p50 "
-              f"{slow['callback_p50_ms']:.2f} ms, p90 {slow['callback_p90_ms']:.2f} ms, "
-              f"max {slow['callback_max_ms']:.2f} ms; round trip {slow['round_trip_p50_ms']:.0f} ms")  # fmt: skip
+    for label, row in slow.items():
+        print(f"{label}slow service ({row['service_s']} s a frame, 10 Hz camera): {row['frames_in']} in, "
+              f"{row['frames_out']} out, {row['skipped']} skipped; executor callbacks p50 "
+              f"{row['callback_p50_ms']:.2f} ms, p90 {row['callback_p90_ms']:.2f} ms, "
+              f"max {row['callback_max_ms']:.2f} ms; round trip {row['round_trip_p50_ms']:.0f} ms")  # fmt: skip
     if args.json is not None:
-        document = {"rows": rows, "runs": runs, "slow": slow, "cpu": cpu_name(), "load": [load_before, load_after]}
+        document = {"rows": rows, "runs": runs, "slow": slow, "cpu": cpu_name(), "load": [load_before, load_after],
+                    "nodes": {k or "node": str(v) for k, v in nodes.items()}}  # fmt: skip
         args.json.write_text(json.dumps(document, indent=2))
     return 0
 
