@@ -7,7 +7,8 @@ robot's one rule for pairs and cameras, which the ROS 2 node follows too.
 with ``f``, ``T``, the valid window and min/max disparity) and the uncertainty as a 32FC1
 ``sensor_msgs/msg/Image``, stamped and framed like the left image, following the conventions of
 the ROS 2 node (:mod:`service.client.disparity_image`): the disparity and its range minus
-``cx_l - cx_r`` of the pair's camera. Unknown ``f`` or ``T`` are written as NaN, never as 0.
+``cx_l - cx_r`` of the pair's camera, the pixels that are no measurement just below
+``min_disparity``. Unknown ``f`` or ``T`` are written as NaN, never as 0.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import numpy as np
 from rosbags.rosbag2 import StoragePlugin, Writer
 
 from cfnet_recordings.bag import IMAGE, StereoPair, typestore
-from service.client.disparity_image import adjusted_disparity, disparity_range
+from service.client.disparity_image import adjusted_disparity, disparity_range, mark_invalid, measured
 from service.client.types import StereoResult
 
 DISPARITY = "stereo_msgs/msg/DisparityImage"
@@ -87,9 +88,12 @@ class DisparityBagWriter:
         )
         doffs = 0.0 if pair.camera is None else pair.camera.doffs
         low, high, step = disparity_range(self.max_disparity, doffs)
+        adjusted = adjusted_disparity(result.disparity, doffs, out=np.empty_like(result.disparity))
+        focal_baseline = None if focal_px is None or baseline_m is None else focal_px * baseline_m
+        mark_invalid(adjusted, measured(result.disparity, adjusted, focal_baseline), low - 1.0)
         message = self.types[DISPARITY](
             header=header,
-            image=self._image(header, adjusted_disparity(result.disparity, doffs)),
+            image=self._image(header, adjusted),
             # Unknown camera parameters are NaN: a 0 would read as a value (and f·T/d = 0 m).
             f=math.nan if focal_px is None else float(focal_px),
             t=math.nan if baseline_m is None else float(baseline_m),

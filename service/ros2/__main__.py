@@ -4,8 +4,12 @@
         -p ca_file:=/etc/cfnet/ca.crt -p cert_file:=/etc/cfnet/robot.crt -p key_file:=/etc/cfnet/robot.key
     cfnet-ros2 --ros-args -p target:=127.0.0.1:50051 -p plaintext:=true -p approximate_sync:=true
 
-Parameters: :mod:`service.ros2.config` (and ``docs/ros2.md``). Exit status 0 after SIGINT or
-SIGTERM, 2 when the parameters or TLS files cannot work, or rclpy cannot load.
+    cfnet-ros2 --ros-args --params-file cfnet_stereo.yaml -p autostart:=false   # for a lifecycle manager
+
+Parameters: :mod:`service.ros2.config` (and ``docs/ros2.md``; an example file beside this one,
+``cfnet_stereo.yaml``). With ``autostart`` (the default) the node configures and activates
+itself; without, it waits for the lifecycle services. Exit status 0 after SIGINT, SIGTERM or the
+shutdown transition, 2 when the parameters or TLS files cannot work at start, or rclpy cannot load.
 """
 
 from __future__ import annotations
@@ -17,8 +21,6 @@ import sys
 from collections.abc import Sequence
 
 from service.ros2.environment import ensure_rclpy, keep_freed_memory
-
-NODE_NAME = "cfnet_stereo"
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -34,48 +36,39 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     keep_freed_memory()
     import rclpy
-    from rcl_interfaces.msg import ParameterDescriptor
+    from rclpy.exceptions import ParameterException
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.lifecycle import TransitionCallbackReturn
 
-    from service.client import TlsConfig, TlsConfigError
-    from service.ros2.config import config_from_parameters, declare_parameters, describe
     from service.ros2.node import StereoDepthNode
 
     # The bridge's own (rare) errors go to stderr beside rclpy's log lines.
     logging.basicConfig(level=logging.WARNING, format="[%(levelname)s] [%(name)s]: %(message)s")
     rclpy.init(args=args)
-    node = rclpy.create_node(NODE_NAME)
-    log = node.get_logger()
-    stereo = None
+    node = None
     try:
-        # Dynamic typing: `-p timeout:=5` (an int) is as good as 5.0; config_from_parameters checks.
-        descriptor = ParameterDescriptor(dynamic_typing=True)
-        values = declare_parameters(lambda name, default: node.declare_parameter(name, default, descriptor))
         try:
-            config = config_from_parameters(values)
-            s = config.service
-            TlsConfig.resolve(
-                plaintext=s.plaintext, ca_file=s.ca_file, cert_file=s.cert_file, key_file=s.key_file,
-                server_name=s.server_name,
-            )  # fmt: skip
-        except (ValueError, TlsConfigError) as exc:
-            log.error(f"bad configuration: {exc}")
+            node = StereoDepthNode()
+        except ParameterException as exc:  # a value of another type, or out of its range
+            sys.stderr.write(f"bad parameter: {exc}\n")
             return 2
-        log.info(f"configuration: {describe(config)}")
-        stereo = StereoDepthNode(node, config)
-        stereo.start()
+        if node.autostart:
+            if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
+                return 2  # the reason is logged
+            node.trigger_activate()
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         # The ~60 000 objects of the imports and set-up live as long as the node: out of the
         # collector's reach, an occasional full collection no longer holds the GIL for ~30 ms.
         gc.freeze()
         with contextlib.suppress(KeyboardInterrupt, ExternalShutdownException):  # SIGINT, SIGTERM
-            executor.spin()
+            while rclpy.ok() and not node.finalized:  # the shutdown transition ends the process
+                executor.spin_once(timeout_sec=0.5)
         return 0
     finally:
-        if stereo is not None:
-            stereo.close()
-        node.destroy_node()
+        if node is not None:
+            node.close()
+            node.destroy_node()
         rclpy.try_shutdown()
 
 

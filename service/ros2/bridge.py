@@ -73,6 +73,8 @@ class BridgeStatus:
     connections: int
     #: CPU seconds the loop thread has used (requests, answers, gRPC's Python side)
     loop_cpu_s: float = 0.0
+    #: seconds the oldest frame in flight has waited for its answer (0: none in flight)
+    waiting_s: float = 0.0
 
 
 class ServiceBridge:
@@ -124,8 +126,20 @@ class ServiceBridge:
         except RuntimeError:  # the loop closed meanwhile (shutting down)
             self._on_skipped(job)
 
+    def update(self, config: ServiceConfig) -> None:
+        """Take a new configuration of the same connection (target and TLS unchanged): the
+        per-frame timeout, ``max_in_flight`` and the back-off apply from the next frame."""
+        if config.connection() != self.config.connection():
+            raise ValueError("a new target or TLS setting needs a new bridge (a new connection)")
+        self.config = config
+        loop, wake = self._loop, self._wake
+        if loop is not None and wake is not None and not loop.is_closed():
+            with contextlib.suppress(RuntimeError):  # the loop closed meanwhile
+                loop.call_soon_threadsafe(wake.set)  # a larger max_in_flight frees a slot
+
     def status(self) -> BridgeStatus:
         with self._lock:
+            oldest = self._in_flight[0].sent if self._in_flight else None
             return BridgeStatus(
                 state=self._state,
                 last_error=self._last_error,
@@ -136,6 +150,7 @@ class ServiceBridge:
                 pending=0 if self._mailbox is None else 1,
                 connections=self._connections,
                 loop_cpu_s=self._loop_cpu_s,
+                waiting_s=0.0 if oldest is None else time.perf_counter() - oldest,
             )
 
     def stop(self, timeout: float = 10.0) -> None:

@@ -1,7 +1,7 @@
 """The node's counters and timings, and the ``diagnostic_msgs/DiagnosticArray`` that shows them.
 
 Frames are counted where they end, so that (once nothing is in flight)
-``pairs = out + skipped + failed + dropped_pairs + idle``:
+``pairs = out + skipped + failed + dropped_size_mismatch + dropped_stale + idle``:
 
 * ``images_in``: images received (both sides), ``infos_in``: camera_infos received;
   ``images_unpaired``: dropped without a partner;
@@ -11,13 +11,19 @@ Frames are counted where they end, so that (once nothing is in flight)
 * ``answered``: pairs the service answered; ``out``: answered and published; ``skipped``: stale
   (``skipped_local``: replaced in the mailbox by a newer pair before being sent,
   ``skipped_service``: skipped by the service); ``failed``: answered with an error, or lost in
-  flight when the stream broke;
+  flight when the stream broke; ``dropped_stale``: answered after ``max_age`` (not published);
+* ``dropped_waiting``: pairs made but still waiting for their camera_info (not yet counted in
+  ``pairs``) when the node was deactivated or its pairing options changed;
 * ``lost_in_transport``: images the middleware reports lost before they reached the node.
 
 Timings (ms, p50/p90/max over the last 200): the service's round trip (sent to answered), and
 what the node itself spends per frame: converting the two images, making the outputs (disparity,
-depth, cloud) and publishing them; ``callback_*`` are the executor's callbacks, which stay short
-because none waits for the service (``callback_max_ever_ms``: since start, first calls included).
+depth, cloud) and publishing them; ``stamp_age``: the node clock at publishing minus the image
+stamp (what a consumer's view is behind the camera, the sensor-to-output latency when the clocks
+agree); ``callback_*`` are the executor's callbacks, which stay short because none waits for the
+service (``callback_max_ever_ms``: since start, first calls included). Rates (Hz, over the last
+diagnostics period of the node clock): ``rate_images_hz`` (images in, both sides),
+``rate_in_hz`` (pairs), ``rate_out_hz`` (frames published).
 ``cpu_executor_s``, ``cpu_link_s`` and ``cpu_publisher_s``: CPU seconds since start of the
 executor's callbacks, the gRPC loop thread and the publishing thread, which splits into
 ``cpu_outputs_s`` (making the messages: numpy) and ``cpu_publish_s`` (``Publisher.publish``:
@@ -34,7 +40,8 @@ from typing import Any
 
 import numpy as np
 
-from service.ros2.bridge import BridgeStatus, ConnectionState
+from service.ros2.availability import DepthStatus
+from service.ros2.bridge import BridgeStatus
 
 COUNTERS = (
     "images_in",
@@ -50,11 +57,13 @@ COUNTERS = (
     "skipped_local",
     "skipped_service",
     "failed",
+    "dropped_stale",
+    "dropped_waiting",
     "lost_in_transport",
 )
-TIMINGS = ("round_trip", "convert", "outputs", "publish", "callback")
-#: DiagnosticStatus levels (diagnostic_msgs uses one byte).
-OK, WARN, ERROR = 0, 1, 2
+TIMINGS = ("round_trip", "convert", "outputs", "publish", "stamp_age", "callback")
+#: The counters that rates are given for: value name -> counter.
+RATES = {"rate_images_hz": "images_in", "rate_in_hz": "pairs", "rate_out_hz": "out"}
 
 
 @dataclass
@@ -122,30 +131,60 @@ class CameraState:
     reason: str = "no pair yet"
 
 
+@dataclass
+class Rates:
+    """Rates of :data:`RATES`' counters between two diagnostics messages (node clock)."""
+
+    _last: tuple[int, dict[str, int]] | None = None
+    hz: dict[str, float] = field(default_factory=lambda: dict.fromkeys(RATES, float("nan")))
+
+    def update(self, now_ns: int, counts: dict[str, int]) -> dict[str, float]:
+        """The rates since the previous call (kept when the clock has not moved: a paused
+        ``/clock``), NaN before two calls."""
+        if self._last is not None and now_ns > self._last[0]:
+            seconds = (now_ns - self._last[0]) / 1e9
+            self.hz = {k: (counts[c] - self._last[1][c]) / seconds for k, c in RATES.items()}
+        if self._last is None or now_ns > self._last[0]:
+            self._last = (now_ns, {c: counts[c] for c in RATES.values()})
+        return dict(self.hz)
+
+
 def status_values(
-    stats: NodeStats, link: BridgeStatus, camera: CameraState, graph: dict[str, int]
+    stats: NodeStats,
+    link: BridgeStatus | None,
+    camera: CameraState,
+    depth: DepthStatus,
+    rates: dict[str, float],
+    graph: dict[str, str],
 ) -> tuple[int, str, list[tuple[str, str]]]:
-    """``(level, message, [(key, value), ...])`` of the node's DiagnosticStatus; ``graph``: the
-    subscribers of each output and the publishers of each input, by name."""
+    """``(level, message, [(key, value), ...])`` of the node's DiagnosticStatus.
+
+    The level is the depth status's (WARN while inactive or first connecting, ERROR when the
+    service is lost, stalled or failing: :mod:`service.ros2.availability`), and at least WARN
+    without a usable camera model. ``graph``: the subscribers of each output and the publishers
+    and topic of each input, by name."""
     counts, timings, callback_ms = stats.snapshot()
-    problems = []
-    level = OK
-    if link.state != ConnectionState.CONNECTED:
-        level = ERROR
-        problems.append(f"service {link.state.value}" + (f": {link.last_error}" if link.last_error else ""))
+    level, problems = depth.level, [] if depth.available else [depth.message]
     if not camera.ok:
-        level = max(level, WARN)
+        level = max(level, 1)
         problems.append(f"no depth or points2: {camera.reason}")
     message = "; ".join(problems) if problems else "ok"
     values: list[tuple[str, str]] = [
-        ("connection", link.state.value),
-        ("last_error", link.last_error),
-        ("weights_id", link.weights_id),
-        ("random_weights", str(link.random_weights).lower()),
-        ("max_disparity", f"{link.max_disparity:g}"),
-        ("connections", str(link.connections)),
-        ("in_flight", str(link.in_flight)),
-        ("pending", str(link.pending)),
+        ("depth_status", depth.cause),
+        ("connection", "inactive" if link is None else link.state.value),
+    ]
+    if link is not None:
+        values += [
+            ("last_error", link.last_error),
+            ("weights_id", link.weights_id),
+            ("random_weights", str(link.random_weights).lower()),
+            ("max_disparity", f"{link.max_disparity:g}"),
+            ("connections", str(link.connections)),
+            ("in_flight", str(link.in_flight)),
+            ("pending", str(link.pending)),
+            ("waiting_s", f"{link.waiting_s:.3f}"),
+        ]
+    values += [
         ("camera_info", "ok" if camera.ok else camera.reason),
         ("frames_in", str(counts["pairs"])),
         ("frames_out", str(counts["out"])),
@@ -153,14 +192,15 @@ def status_values(
         ("frames_unpaired", str(counts["images_unpaired"])),
     ]
     values += [(name, str(value)) for name, value in counts.items()]
+    values += [(name, f"{hz:.2f}") for name, hz in rates.items()]
     for name, (p50, p90, peak) in timings.items():
         values += [(f"{name}_p50_ms", f"{p50:.3f}"), (f"{name}_p90_ms", f"{p90:.3f}")]
         values.append((f"{name}_max_ms", f"{peak:.3f}"))
     values.append(("callback_max_ever_ms", f"{callback_ms:.3f}"))
     # Cumulative CPU by thread: divided by frames_out, what the node spends per frame.
     values += [(f"cpu_{role}_s", f"{seconds:.6f}") for role, seconds in stats.cpu_snapshot().items()]
-    values.append(("cpu_link_s", f"{link.loop_cpu_s:.6f}"))
-    values += [(key, str(n)) for key, n in graph.items()]
+    values.append(("cpu_link_s", f"{0.0 if link is None else link.loop_cpu_s:.6f}"))
+    values += list(graph.items())
     return level, message, values
 
 

@@ -1,140 +1,299 @@
 """The ROS 2 node: a stereo camera's topics in, disparity, uncertainty, depth and points2 out.
 
+A managed (``rclpy.lifecycle``) node. By default it configures and activates itself at start
+(``autostart:=true``), so ``cfnet-ros2`` works as a plain node; with ``autostart:=false`` it
+waits unconfigured for a lifecycle manager (nav2's ``lifecycle_manager``, ``ros2 lifecycle
+set``), which is how a robot brings its stack up in order. Transitions:
+
+* **configure**: read and validate the parameters (:mod:`service.ros2.config`; a bad value or
+  TLS files that cannot work fail the transition with the reason), create the output publishers
+  and the diagnostics;
+* **activate**: connect to the service and publish; the inputs are subscribed while an output
+  has a subscriber (:mod:`service.ros2.inputs`: nothing is received or decoded for nobody);
+* **deactivate**: unsubscribe, drop the pairs waiting for camera_info, close the connection,
+  stop publishing; **cleanup** releases the publishers and timers; **shutdown** releases
+  everything from any state (the process then exits).
+
 Topics (relative: remap or push into a namespace, like image_pipeline's ``disparity_node``):
+inputs by image_transport's naming (:mod:`service.ros2.inputs`); outputs ``disparity``,
+``uncertainty``, ``depth`` with ``depth/camera_info``, ``depth_uncertainty``, ``points2``
+(:mod:`service.ros2.publishing`), reliable, keep last 2; the latched ``depth_status``
+(:mod:`service.ros2.availability`); ``/diagnostics`` every ``diagnostics_period``. Every
+publisher and subscription takes ``qos_overrides.<topic>.<publisher|subscription>.*``.
 
-* in, sensor-data QoS (best effort, depth ``queue_size``): ``left/image_rect``,
-  ``right/image_rect`` (``sensor_msgs/Image``; with ``image_transport:=compressed``
-  ``left/image_rect/compressed``, ``right/image_rect/compressed`` as ``CompressedImage``),
-  ``left/camera_info``, ``right/camera_info``;
-* out, reliable, depth 2, only built when someone subscribes: ``disparity``
-  (``stereo_msgs/DisparityImage``), ``uncertainty``, ``depth`` (32FC1), ``points2``
-  (``PointCloud2``); ``/diagnostics`` every ``diagnostics_period``.
+**One clock.** Pairing deadlines, the hold timer, ``max_age``, stamp ages, rates and the
+diagnostics run on the node's clock, so ``use_sim_time`` with a paused, slowed or replayed bag
+behaves consistently; only what concerns the service (its round trip, reconnection back-off,
+``unavailable_after``) is wall time, since the service runs in real time whatever ``/clock`` says.
 
-Executor callbacks convert and pair (:mod:`cfnet_recordings`: the robot's one rule for pairs,
-their camera_info and the camera, which the bag reader shares), then hand the pair to the
-:class:`~service.ros2.bridge.ServiceBridge`; the answers are published from the bridge's
-worker thread, into messages reused from frame to frame
-(:class:`~service.ros2.outputs.MessageBuffers`). Nothing a camera or the service does ends the
-node: bad frames are dropped and counted (:mod:`service.ros2.diagnostics`), a lost service is
-reconnected.
+Parameters are live (:mod:`service.ros2.config`): a set-parameters callback validates each change
+and refuses it with the reason, or it applies from the next frame (a new target or TLS setting
+reconnects). Executor callbacks convert and pair (:mod:`cfnet_recordings`), then hand the pair to
+the :class:`~service.ros2.bridge.ServiceBridge`; answers are published from the bridge's worker
+thread. Nothing a camera or the service does ends the node.
 """
 
 from __future__ import annotations
 
 import itertools
+import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
-from functools import partial
 from typing import Any
 
-import numpy as np
-from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.event_handler import PublisherEventCallbacks, QoSMessageLostInfo, SubscriptionEventCallbacks
-from rclpy.node import Node
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType, SetParametersResult
+from rclpy.clock import Clock, ClockType
+from rclpy.event_handler import PublisherEventCallbacks
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from rclpy.parameter import Parameter as RosParameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
-from stereo_msgs.msg import DisparityImage
+from rclpy.qos_overriding_options import QoSOverridingOptions
 
 from cfnet_recordings.camera import CameraInfoError, StereoCamera
-from cfnet_recordings.images import BadImageError, CameraImage, UnusableEncodingError, compressed_image, raw_image
-from cfnet_recordings.pairing import SIDES, MatchedPair, Side, StereoSynchronizer, pair_camera
-from service.client import Frame, StereoResult
+from cfnet_recordings.pairing import pair_camera
+from service.client import Frame, StereoResult, TlsConfig
+from service.ros2.availability import DepthStatus, depth_status
 from service.ros2.bridge import ConnectionState, Job, ServiceBridge
-from service.ros2.camera import adjusted_disparity, depth_map, valid_mask
-from service.ros2.cloud import organised_points
-from service.ros2.config import NodeConfig
-from service.ros2.diagnostics import CameraState, NodeStats, diagnostic_array, status_values
-from service.ros2.outputs import MessageBuffers, disparity_image
+from service.ros2.config import (
+    BY_NAME,
+    PARAMETERS,
+    Apply,
+    NodeConfig,
+    Parameter,
+    ServiceConfig,
+    config_from_parameters,
+    describe,
+)
+from service.ros2.diagnostics import CameraState, NodeStats, Rates, diagnostic_array, status_values
+from service.ros2.inputs import Inputs, Pair
+from service.ros2.publishing import OUTPUT_TYPES, AnswerPublisher, PairContext
+
+NODE_NAME = "cfnet_stereo"
+#: How often (s, wall time) the depth status looks at frames waiting for their answer.
+WATCHDOG_PERIOD_S = 0.1
+
+_TYPES = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,
+          float: ParameterType.PARAMETER_DOUBLE, str: ParameterType.PARAMETER_STRING}  # fmt: skip
 
 
-@dataclass(frozen=True)
-class Received:
-    """An input image as it waits for its partner: header, pixels, seconds spent converting it."""
-
-    header: Any
-    image: CameraImage
-    convert_s: float
-
-
-@dataclass(frozen=True)
-class PairContext:
-    """What publishing a pair's answer needs: the left header, the camera (None: unknown)."""
-
-    header: Any
-    left: CameraImage
-    camera: StereoCamera | None
-
-
-def stamp_ns(header: Any) -> int:
-    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
+def descriptor(parameter: Parameter) -> ParameterDescriptor:
+    """The typed ``ParameterDescriptor`` of a parameter: its description (with when a change
+    applies), its range, read-only for those set at start."""
+    out = ParameterDescriptor(
+        name=parameter.name, type=_TYPES[type(parameter.default)], read_only=parameter.apply == Apply.START,
+        description=f"{parameter.description} [{parameter.apply.value}]",
+    )  # fmt: skip
+    if parameter.low is not None and parameter.high is not None:
+        if isinstance(parameter.default, float):
+            out.floating_point_range = [FloatingPointRange(from_value=parameter.low, to_value=parameter.high, step=0.0)]
+        else:
+            out.integer_range = [IntegerRange(from_value=int(parameter.low), to_value=int(parameter.high), step=1)]
+    if parameter.choices:
+        out.additional_constraints = f"one of: {', '.join(parameter.choices)}"
+    return out
 
 
-class StereoDepthNode:
-    """The node's behaviour on a ``rclpy`` :class:`~rclpy.node.Node` (see the module)."""
+def check_tls(service: ServiceConfig) -> None:
+    """TlsConfigError when the TLS settings cannot work (files missing, given for plaintext)."""
+    TlsConfig.resolve(
+        plaintext=service.plaintext, ca_file=service.ca_file, cert_file=service.cert_file, key_file=service.key_file,
+        server_name=service.server_name,
+    )  # fmt: skip
 
-    def __init__(self, node: Node, config: NodeConfig) -> None:
-        self.node, self.config = node, config
-        self.log = node.get_logger()
+
+class StereoDepthNode(LifecycleNode):
+    """The node (see the module); ``kwargs`` go to rclpy's ``LifecycleNode``."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(NODE_NAME, **kwargs)
         self.stats = NodeStats()
-        self.sync: StereoSynchronizer[Received, CameraInfo] = StereoSynchronizer(config.sync)
+        # Typed descriptors: rclpy refuses a value of another type or outside its range itself.
+        for parameter in PARAMETERS:
+            self.declare_parameter(parameter.name, parameter.default, descriptor(parameter))
+        self.config: NodeConfig | None = None
+        self.inputs: Inputs | None = None
+        self.outputs: dict[str, Any] = {}
+        self.bridge: ServiceBridge | None = None
+        self.answers: AnswerPublisher | None = None
+        self.finalized = False
+        self._active = False
+        self._node_timers: dict[str, Any] = {}
         self._camera_state = CameraState()
         self._logged: set[str] = set()
         self._ids = itertools.count()
         self._connected_once = False
-        compressed = config.image_transport == "compressed"
-        image_type: Any = CompressedImage if compressed else Image
-        suffix = "/compressed" if compressed else ""
-        # Sensor-data QoS (rclpy's qos_profile_sensor_data) with queue_size as its depth.
-        qos_in = QoSProfile(
-            history=HistoryPolicy.KEEP_LAST, depth=config.sync.queue_size,
-            reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE,
-        )  # fmt: skip
-        qos_out = QoSProfile(
-            history=HistoryPolicy.KEEP_LAST, depth=2,
-            reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE,
-        )  # fmt: skip
+        self._failing = ""  # the last answer's error, '' when it was good
+        self._status_lock = threading.Lock()
+        self._status: DepthStatus | None = None
+        self._rates = Rates()
         # No rclpy default QoS-event handlers (a log line on an incompatible QoS or type, which
-        # the other side logs too): each is a waitable the executor checks on every wake, and
-        # the 20 of them took 0.1 ms a wake, ~4 wakes a frame. Only message_lost is kept.
+        # the other side logs too): each is a waitable the executor checks on every wake.
         quiet = PublisherEventCallbacks(use_default_callbacks=False)
-        self.inputs: dict[str, Any] = {}
-        for side in SIDES:
-            topic = f"{side}/image_rect{suffix}"
-            events = SubscriptionEventCallbacks(message_lost=self._on_message_lost, use_default_callbacks=False)
-            self.inputs[topic] = node.create_subscription(
-                image_type, topic, self._timed(partial(self._on_image, side, topic)), qos_in, event_callbacks=events
-            )
-            info_topic = f"{side}/camera_info"
-            self.inputs[info_topic] = node.create_subscription(
-                CameraInfo, info_topic, self._timed(partial(self._on_info, side)), qos_in,
-                event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False),
-            )  # fmt: skip
-        self.pub_disparity = node.create_publisher(DisparityImage, "disparity", qos_out, event_callbacks=quiet)
-        self.pub_uncertainty = node.create_publisher(Image, "uncertainty", qos_out, event_callbacks=quiet)
-        self.pub_depth = node.create_publisher(Image, "depth", qos_out, event_callbacks=quiet)
-        self.pub_points = node.create_publisher(PointCloud2, "points2", qos_out, event_callbacks=quiet)
-        self.outputs = {
-            "disparity": self.pub_disparity, "uncertainty": self.pub_uncertainty,
-            "depth": self.pub_depth, "points2": self.pub_points,
-        }  # fmt: skip
-        self.pub_diagnostics = node.create_publisher(DiagnosticArray, "/diagnostics", 10, event_callbacks=quiet)
-        self.bridge = ServiceBridge(config.service, self._on_result, self._on_skipped, self._on_lost, self._on_state)
-        self._buffers = MessageBuffers()  # used by the bridge's one publisher thread only
-        wait = config.sync.camera_info_wait_s
-        self._hold_timer = node.create_timer(max(wait / 4, 0.005), self._timed(self._on_hold_timer))
-        self._hold_timer.cancel()  # runs only while a pair waits for its camera_info
-        self._diagnostics_timer = node.create_timer(config.diagnostics_period_s, self._timed(self.publish_diagnostics))
+        overridable = QoSOverridingOptions.with_default_policies()
+        self.pub_diagnostics = self.create_publisher(
+            DiagnosticArray, "/diagnostics", 10, event_callbacks=quiet, qos_overriding_options=overridable
+        )
+        latched = QoSProfile(
+            history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+            durability=DurabilityPolicy.TRANSIENT_LOCAL,
+        )  # fmt: skip
+        self.pub_status = self.create_publisher(
+            DiagnosticStatus, "depth_status", latched, event_callbacks=quiet, qos_overriding_options=overridable
+        )
+        # After the declarations: the start values are validated by configure, changes here.
+        self.add_on_set_parameters_callback(self._validate_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
+        self._update_status()
 
-    def start(self) -> None:
-        self.bridge.start()
+    @property
+    def autostart(self) -> bool:
+        return bool(self.get_parameter("autostart").value)
 
-    def close(self) -> None:
-        self.bridge.stop()
+    def _values(self) -> dict[str, Any]:
+        return {p.name: self.get_parameter(p.name).value for p in PARAMETERS}
+
+    def _now_ns(self) -> int:
+        return self.get_clock().now().nanoseconds
 
     def _shutting_down(self) -> bool:
         """True once rclpy's context is shut down (by a signal or ``rclpy.shutdown``)."""
-        return not self.node.context.ok()
+        return not self.context.ok()
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        try:
+            config = config_from_parameters(self._values())
+            check_tls(config.service)
+        except ValueError as exc:  # TlsConfigError is one
+            self.get_logger().error(f"bad configuration: {exc}")
+            return TransitionCallbackReturn.FAILURE
+        self.config = config
+        self.get_logger().info(f"configuration: {describe(config)}")
+        for name, msg_type in OUTPUT_TYPES.items():
+            # One profile per topic: rclpy writes a topic's qos_overrides into the profile given.
+            qos_out = QoSProfile(
+                history=HistoryPolicy.KEEP_LAST, depth=2,
+                reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE,
+            )  # fmt: skip
+            # matched: the inputs follow whether anyone listens (the only event handler kept)
+            events = PublisherEventCallbacks(matched=self._on_matched, use_default_callbacks=False)
+            self.outputs[name] = self.create_lifecycle_publisher(
+                msg_type, name, qos_out, event_callbacks=events,
+                qos_overriding_options=QoSOverridingOptions.with_default_policies(),
+            )  # fmt: skip
+        self.answers = AnswerPublisher(self.outputs, self.stats, self._now_ns)
+        self.inputs = Inputs(self, config.sync, config.image_transport, self.stats, self._timed, self._on_pairs)
+        self._node_timers["diagnostics"] = self._diagnostics_timer(config.diagnostics_period_s)
+        steady = Clock(clock_type=ClockType.STEADY_TIME)  # the service's time, not /clock's
+        watchdog = self._timed(self._update_status)
+        self._node_timers["watchdog"] = self.create_timer(WATCHDOG_PERIOD_S, watchdog, clock=steady)
+        return super().on_configure(state)
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        assert self.config is not None
+        self.bridge = self._new_bridge(self.config.service)
+        self._active = True
+        result = super().on_activate(state)  # enables the output publishers
+        self._update_inputs()
+        self._update_status()
+        return result
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._deactivate()
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._cleanup()
+        return super().on_cleanup(state)
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.close()
+        self.finalized = True
+        return super().on_shutdown(state)
+
+    def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.close()
+        return super().on_error(state)
+
+    def close(self) -> None:
+        """Release everything, from any state (shutdown, error, the process ending)."""
+        if self._active:
+            self._deactivate()
+        if self.config is not None:
+            self._cleanup()
+
+    def _deactivate(self) -> None:
+        self._active = False
+        if self.inputs is not None:
+            self.inputs.unsubscribe()
+            self.inputs.drop_waiting()
+        if self.bridge is not None:
+            self.bridge.stop()  # answers still in flight are not published
+            self.bridge = None
+        self._update_status()
+
+    def _cleanup(self) -> None:
+        if self.inputs is not None:
+            self.inputs.close()
+            self.inputs = None
+        for publisher in self.outputs.values():
+            self.destroy_lifecycle_publisher(publisher)
+        self.outputs = {}
+        for timer in self._node_timers.values():
+            self.destroy_timer(timer)
+        self._node_timers = {}
+        self.answers = None
+        self.config = None
+
+    def _diagnostics_timer(self, period_s: float) -> Any:
+        return self.create_timer(period_s, self._timed(self.publish_diagnostics))  # the node's clock
+
+    def _new_bridge(self, service: ServiceConfig) -> ServiceBridge:
+        bridge = ServiceBridge(service, self._on_result, self._on_skipped, self._on_lost, self._on_state)
+        bridge.start()
+        return bridge
+
+    # ------------------------------------------------------------------ parameters
+
+    def _validate_parameters(self, parameters: list[RosParameter]) -> SetParametersResult:
+        """Refuse a change that cannot work, with the reason (rclpy has checked types and ranges)."""
+        ours = {p.name: p.value for p in parameters if p.name in BY_NAME}
+        if not ours:
+            return SetParametersResult(successful=True)
+        try:
+            config = config_from_parameters({**self._values(), **ours})
+            if any(BY_NAME[name].apply == Apply.RECONNECT for name in ours):
+                check_tls(config.service)
+        except ValueError as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        return SetParametersResult(successful=True)
+
+    def _apply_parameters(self, parameters: list[RosParameter]) -> None:
+        """Apply accepted changes to a configured node (an unconfigured one reads them at configure)."""
+        old = self.config
+        if old is None or not any(p.name in BY_NAME for p in parameters):
+            return
+        new = self.config = config_from_parameters(self._values())
+        if new.service.connection() != old.service.connection():
+            if self.bridge is not None:
+                self.get_logger().info(f"new service settings: reconnecting to {new.service.target}")
+                self.bridge.stop()
+                self._connected_once = False
+                self.bridge = self._new_bridge(new.service)
+        elif new.service != old.service and self.bridge is not None:
+            self.bridge.update(new.service)
+        if self.inputs is not None:
+            if new.sync != old.sync:
+                self.inputs.set_sync(new.sync)
+            if new.image_transport != old.image_transport:
+                self.inputs.set_transport(new.image_transport)
+        if new.diagnostics_period_s != old.diagnostics_period_s:
+            self.destroy_timer(self._node_timers["diagnostics"])
+            self._node_timers["diagnostics"] = self._diagnostics_timer(new.diagnostics_period_s)
+        self.get_logger().info(f"parameters set: {', '.join(f'{p.name}={p.value!r}' for p in parameters)}")
+        self._update_status()
 
     # ------------------------------------------------------------------ executor callbacks
 
@@ -160,44 +319,29 @@ class StereoDepthNode:
     def _once(self, key: str, message: str) -> None:
         if key not in self._logged:
             self._logged.add(key)
-            self.log.warning(message)
+            self.get_logger().warning(message)
 
-    def _on_image(self, side: Side, topic: str, msg: Any) -> None:
-        t0 = time.perf_counter()
-        self.stats.add("images_in")
-        try:
-            image = compressed_image(msg) if isinstance(msg, CompressedImage) else raw_image(msg)
-        except UnusableEncodingError as exc:
-            self.stats.add("dropped_encoding")
-            key = str(getattr(msg, "encoding", getattr(msg, "format", "")))
-            self._once(f"encoding:{topic}:{key}", f"{topic}: {exc}; its frames are dropped")
+    def _listened(self) -> bool:
+        return any(pub.get_subscription_count() for pub in self.outputs.values())
+
+    def _on_matched(self, info: Any) -> None:
+        self._update_inputs()
+
+    def _update_inputs(self) -> None:
+        """Inputs subscribed while active and an output has a subscriber (stereo_image_proc's way)."""
+        if self.inputs is None:
             return
-        except BadImageError as exc:
-            self.stats.add("dropped_bad_image")
-            self.log.warning(f"{topic}: {exc}; frame dropped", throttle_duration_sec=10.0)
-            return
-        received = Received(msg.header, image, time.perf_counter() - t0)
-        self._dispatch(self.sync.add_image(side, stamp_ns(msg.header), received, time.monotonic_ns()))
+        if self._active and self._listened():
+            self.inputs.subscribe()
+        elif self.inputs.subscribed:
+            self.inputs.unsubscribe()
+            self.inputs.drop_waiting()
 
-    def _on_info(self, side: Side, msg: CameraInfo) -> None:
-        self.stats.add("infos_in")
-        self._dispatch(self.sync.add_info(side, stamp_ns(msg.header), msg, time.monotonic_ns()))
-
-    def _on_hold_timer(self) -> None:
-        self._dispatch(self.sync.poll(time.monotonic_ns()))
-
-    def _on_message_lost(self, info: QoSMessageLostInfo) -> None:
-        self.stats.add("lost_in_transport", int(info.total_count_change))
-
-    def _dispatch(self, pairs: list[MatchedPair[Received, CameraInfo]]) -> None:
+    def _on_pairs(self, pairs: list[Pair]) -> None:
         for pair in pairs:
             self._send(pair)
-        if self.sync.held and self._hold_timer.is_canceled():
-            self._hold_timer.reset()
-        elif not self.sync.held and not self._hold_timer.is_canceled():
-            self._hold_timer.cancel()
 
-    def _camera(self, pair: MatchedPair[Received, CameraInfo]) -> StereoCamera | None:
+    def _camera(self, pair: Pair) -> StereoCamera | None:
         try:
             camera = pair_camera(pair, pair.left.image.height, pair.left.image.width)
         except CameraInfoError as exc:
@@ -207,47 +351,80 @@ class StereoDepthNode:
         self._camera_state = CameraState(True, "ok")
         return camera
 
-    def _send(self, pair: MatchedPair[Received, CameraInfo]) -> None:
+    def _send(self, pair: Pair) -> None:
         self.stats.add("pairs")
         left, right = pair.left.image, pair.right.image
         if (left.height, left.width) != (right.height, right.width):
             self.stats.add("dropped_size_mismatch")
-            self.log.warning(
+            self.get_logger().warning(
                 f"left image is {left.width}x{left.height} but right is {right.width}x{right.height}: pair dropped",
                 throttle_duration_sec=10.0,
             )
             return
         camera = self._camera(pair)
-        if not any(pub.get_subscription_count() for pub in self.outputs.values()):
-            self.stats.add("idle")  # nobody listens: spare the service
+        bridge, config = self.bridge, self.config
+        if bridge is None or config is None or not self._listened():
+            self.stats.add("idle")  # nobody listens (the inputs are about to go): spare the service
             return
         self.stats.time("convert", pair.left.convert_s + pair.right.convert_s)
         frame = Frame(
             left=left.payload, right=right.payload, frame_id=str(next(self._ids)),
-            timeout_s=self.config.service.timeout_s, skip_stale=True,
+            timeout_s=config.service.timeout_s, skip_stale=True,
         )  # fmt: skip
-        self.bridge.submit(Job(frame, PairContext(pair.left.header, left, camera)))
+        bridge.submit(Job(frame, PairContext(pair.left.header, pair.stamp_ns, left, camera)))
 
     def publish_diagnostics(self) -> None:
-        self.stats.counts["images_unpaired"] = self.sync.unpaired
-        graph = {f"subscribers_{name}": pub.get_subscription_count() for name, pub in self.outputs.items()}
-        for topic, sub in self.inputs.items():
-            graph[f"publishers_{topic.replace('/', '_')}"] = sub.get_publisher_count()
-        level, message, values = status_values(self.stats, self.bridge.status(), self._camera_state, graph)
-        name = f"{self.node.get_fully_qualified_name()}: stereo depth"
-        stamp = self.node.get_clock().now().to_msg()
-        self.pub_diagnostics.publish(diagnostic_array(stamp, name, self.config.service.target, level, message, values))
+        inputs, config = self.inputs, self.config
+        if inputs is None or config is None:
+            return
+        self.stats.counts["images_unpaired"] = inputs.unpaired
+        graph = {f"subscribers_{name.replace('/', '_')}": str(pub.get_subscription_count())
+                 for name, pub in self.outputs.items()}  # fmt: skip
+        graph.update(inputs.graph())
+        now = self.get_clock().now()
+        rates = self._rates.update(now.nanoseconds, self.stats.snapshot()[0])
+        bridge = self.bridge
+        link = None if bridge is None else bridge.status()
+        status = depth_status(self._active, link, config.service.target, self._failing, config.unavailable_after_s)
+        level, message, values = status_values(self.stats, link, self._camera_state, status, rates, graph)
+        name, target = f"{self.get_fully_qualified_name()}: stereo depth", config.service.target
+        self.pub_diagnostics.publish(diagnostic_array(now.to_msg(), name, target, level, message, values))
+
+    # ------------------------------------------------------------------ depth status
+
+    def _update_status(self) -> None:
+        """Publish the latched depth_status when its cause changed (any thread)."""
+        with self._status_lock:
+            config, bridge = self.config, self.bridge
+            link = None if bridge is None else bridge.status()
+            target = "" if config is None else config.service.target
+            bound = BY_NAME["unavailable_after"].default if config is None else config.unavailable_after_s
+            status = depth_status(self._active, link, target, self._failing, float(bound))
+            if self._status is not None and status.cause == self._status.cause:
+                return
+            self._status = status
+            message = DiagnosticStatus(
+                level=bytes([status.level]), name=f"{self.get_fully_qualified_name()}: depth", message=status.message,
+                hardware_id=target, values=[KeyValue(key="available", value=str(status.available).lower()),
+                                            KeyValue(key="cause", value=status.cause)],
+            )  # fmt: skip
+            self.pub_status.publish(message)
+        if status.level == 2:
+            self.get_logger().warning(status.message)
+        elif status.available:
+            self.get_logger().info(status.message)
 
     # ------------------------------------------------------------------ bridge callbacks
 
     def _on_state(self, state: ConnectionState, message: str) -> None:
         if state == ConnectionState.CONNECTED:
-            self.log.info(f"{message}{' (reconnected)' if self._connected_once else ''}")
+            self.get_logger().info(f"{message}{' (reconnected)' if self._connected_once else ''}")
             self._connected_once = True
         elif state == ConnectionState.RECONNECTING:
-            self.log.warning(f"service unavailable: {message}", throttle_duration_sec=30.0)
+            self.get_logger().warning(f"service unavailable: {message}", throttle_duration_sec=30.0)
         elif state == ConnectionState.FAILED:
-            self.log.error(f"cannot reach the service: {message}")
+            self.get_logger().error(f"cannot reach the service: {message}")
+        self._update_status()
 
     def _on_skipped(self, job: Job) -> None:
         self.stats.add("skipped_local")
@@ -259,7 +436,7 @@ class StereoDepthNode:
         """Publish one answer (runs in the bridge's worker thread, never in the executor)."""
         c0 = time.thread_time()
         try:
-            self._publish(job, result)
+            self._answer(job, result)
         except Exception:
             if self._shutting_down():  # an answer arriving as the context goes (see _timed)
                 return
@@ -267,63 +444,25 @@ class StereoDepthNode:
         finally:
             self.stats.cpu("publisher", time.thread_time() - c0)
 
-    def _publish(self, job: Job, result: StereoResult) -> None:
+    def _answer(self, job: Job, result: StereoResult) -> None:
         self.stats.add("answered")
         self.stats.time("round_trip", job.answered - job.sent)
         if result.status == "skipped":
             self.stats.add("skipped_service")
             return
+        config, answers, bridge = self.config, self.answers, self.bridge
         if not result.ok or result.disparity is None or result.uncertainty is None:
             self.stats.add("failed")
-            self.log.warning(
+            self._failing = f"{result.error_code} {result.error_reason}".strip()
+            self._update_status()
+            self.get_logger().warning(
                 f"frame {result.frame_id}: {result.error_code} {result.error_reason}: {result.error_message}",
                 throttle_duration_sec=10.0,
             )
             return
-        t0 = time.perf_counter()
-        c0 = time.thread_time()
-        ctx: PairContext = job.context
-        want = {name: pub.get_subscription_count() > 0 for name, pub in self.outputs.items()}
-        camera, out = ctx.camera, self.config.output
-        disparity, uncertainty = result.disparity, result.uncertainty
-        buffers, shape, header = self._buffers, disparity.shape, ctx.header
-        # The adjusted disparity goes straight into the DisparityImage's bytes when it is published.
-        target = buffers.view("disparity", shape) if want["disparity"] else None
-        adjusted = adjusted_disparity(disparity, camera, out=target)
-        shifted = camera is not None and camera.doffs != 0
-        geometry = camera is not None and (want["depth"] or want["points2"])
-        valid = None
-        if geometry or out.mask_disparity:
-            valid = valid_mask(disparity, adjusted if shifted else disparity, uncertainty, out.max_uncertainty)
-        messages: list[tuple[Any, Any]] = []
-        if geometry and camera is not None and valid is not None:
-            # The points need the depth even when depth is not published.
-            depth_msg, view = buffers.image("depth", shape)
-            depth = depth_map(adjusted, camera, valid, out=view)
-            if want["depth"]:
-                depth_msg.header = header
-                messages.append((self.pub_depth, depth_msg))
-            if want["points2"]:
-                cloud, points = buffers.cloud(shape)
-                organised_points(depth, camera, ctx.left.array(), out=points)
-                cloud.header = header
-                messages.append((self.pub_points, cloud))
-        if want["disparity"]:  # after depth: masking writes into the adjusted map
-            invalid = ~valid if out.mask_disparity and valid is not None else None
-            max_disparity = self.bridge.status().max_disparity
-            message = disparity_image(header, adjusted, camera, max_disparity, invalid, buffers)
-            messages.insert(0, (self.pub_disparity, message))
-        if want["uncertainty"]:
-            image, view = buffers.image("uncertainty", shape)
-            np.copyto(view, uncertainty)
-            image.header = header
-            messages.insert(1 if want["disparity"] else 0, (self.pub_uncertainty, image))
-        t1, c1 = time.perf_counter(), time.thread_time()
-        for publisher, message in messages:
-            publisher.publish(message)
-        c2 = time.thread_time()
-        self.stats.cpu("outputs", c1 - c0)
-        self.stats.cpu("publish", c2 - c1)
-        self.stats.time("outputs", t1 - t0)
-        self.stats.time("publish", time.perf_counter() - t1)
-        self.stats.add("out")
+        if self._failing:
+            self._failing = ""
+            self._update_status()
+        if config is None or answers is None or bridge is None:
+            return
+        answers.publish(job.context, result.disparity, result.uncertainty, config.output, bridge.status().max_disparity)

@@ -3,9 +3,12 @@
 * ``disparity``: ``stereo_msgs/DisparityImage``: 32FC1 px, adjusted for the principal points'
   offset (:func:`service.ros2.camera.adjusted_disparity`), ``f`` and ``T`` from the camera_info
   P matrices (NaN when unknown), ``min/max_disparity`` the network's search range shifted the
-  same way, ``delta_d`` the float32 step over it, ``valid_window`` the whole image (the network
-  answers every pixel; ``uncertainty`` says how well);
-* ``uncertainty``: 32FC1 px; ``depth``: 32FC1 m (REP 118), NaN where invalid;
+  same way, ``delta_d`` 1/16 px, invalid pixels (:func:`service.ros2.camera.validity`) just
+  below ``min_disparity``, ``valid_window`` the whole image (the network answers every pixel;
+  ``uncertainty`` says how well);
+* ``uncertainty``: 32FC1 px; ``depth``: 32FC1 m (REP 118), NaN where invalid, with
+  ``depth/camera_info`` beside it (the rectified left camera, :func:`depth_camera_info`);
+  ``depth_uncertainty``: 32FC1 m, ``σ_Z = Z²·σ_d/(f·T)``;
 * ``points2``: organised ``PointCloud2`` (:mod:`service.ros2.cloud`).
 
 All are stamped and framed with the left image's header. Large arrays go into the messages as
@@ -22,10 +25,12 @@ from collections.abc import Callable
 from typing import Any, TypeVar
 
 import numpy as np
-from sensor_msgs.msg import Image, PointCloud2, PointField, RegionOfInterest
+from sensor_msgs.msg import CameraInfo, Image, PointCloud2, PointField, RegionOfInterest
 from stereo_msgs.msg import DisparityImage
 
-from service.ros2.camera import StereoCamera, disparity_range
+from cfnet_recordings.camera import StereoCamera
+from service.client.disparity_image import mark_invalid
+from service.ros2.camera import disparity_range
 from service.ros2.cloud import FIELDS, POINT_STEP
 
 M = TypeVar("M")
@@ -150,14 +155,15 @@ def disparity_image(
     disparity: np.ndarray,
     camera: StereoCamera | None,
     max_disparity: float,
-    invalid: np.ndarray | None = None,
+    valid: np.ndarray | None = None,
     buffers: MessageBuffers | None = None,
 ) -> DisparityImage:
     """``stereo_msgs/DisparityImage`` of the adjusted disparity (float32 (H, W) px).
 
-    ``invalid`` (bool (H, W)): pixels to mark invalid, set just below ``min_disparity`` (the
-    message's convention: "any disparity less than min_disparity is invalid"). With ``buffers``
-    the message is the reused one, and ``disparity`` may be its own view (then not copied)."""
+    ``valid`` (bool (H, W)): where the pixel is a measurement; the others are set just below
+    ``min_disparity`` (the message's convention: "any disparity less than min_disparity is
+    invalid"). With ``buffers`` the message is the reused one, and ``disparity`` may be its own
+    view (then not copied)."""
     low, high, step = disparity_range(max_disparity, camera)
     height, width = (int(x) for x in disparity.shape)
     msg: DisparityImage | None = None
@@ -167,8 +173,8 @@ def disparity_image(
         msg, values = buffers.disparity((height, width))
         if values is not disparity:
             np.copyto(values, disparity)
-    if invalid is not None:
-        np.copyto(values, np.float32(low - 1.0), where=invalid)
+    if valid is not None:
+        mark_invalid(values, valid, low - 1.0)
     if msg is None:
         msg = _new(DisparityImage)
         msg.image = float_image(header, values)
@@ -178,6 +184,20 @@ def disparity_image(
     msg.t = float(camera.baseline_m) if camera is not None else math.nan
     msg.min_disparity, msg.max_disparity, msg.delta_d = low, high, step
     return msg
+
+
+def depth_camera_info(header: Any, camera: StereoCamera, height: int, width: int) -> CameraInfo:
+    """The ``sensor_msgs/CameraInfo`` of the depth image (REP 118's sibling ``camera_info``): the
+    rectified left camera, whose frame and pixels the depth shares. ``K`` and ``P`` from its
+    rectified projection (consumers that read ``K``, as nvblox does, get the rectified
+    intrinsics, not the raw camera's), no distortion, ``R`` the identity."""
+    fx, fy, cx, cy = camera.fx, camera.fy, camera.cx, camera.cy
+    info = CameraInfo(header=header, height=height, width=width, distortion_model="plumb_bob")
+    info.d = [0.0] * 5
+    info.k = [fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0]
+    info.r = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+    info.p = [fx, 0.0, cx, 0.0, 0.0, fy, cy, 0.0, 0.0, 0.0, 1.0, 0.0]
+    return info
 
 
 def point_cloud(header: Any, points: np.ndarray, data: array.array[int] | None = None) -> PointCloud2:

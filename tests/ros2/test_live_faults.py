@@ -7,6 +7,8 @@ partner, a burst faster than the service, and a restart of the service under the
 from __future__ import annotations
 
 import math
+import socket
+import time
 from pathlib import Path
 from typing import Any
 
@@ -15,7 +17,15 @@ import numpy as np
 from cfnet_recordings.images import decode
 from service.ros2.cloud import unpack_points
 from tests.ros2.graph import CX, CY, FX, T0, B, H, Live, W
-from tests.ros2.support import NodeProcess, camera_infos, compressed_message, float_map, image_message, wait_for
+from tests.ros2.support import (
+    NodeProcess,
+    camera_infos,
+    compressed_message,
+    disparity_of,
+    float_map,
+    image_message,
+    wait_for,
+)
 from tests.service.helpers import encode, random_pair
 
 
@@ -38,7 +48,7 @@ def test_compressed_images_and_bad_or_missing_camera_info(live: Live) -> None:
     def no_geometry(stamp_ns: int, left: bytes, right: bytes, reason: str) -> None:
         msg = cam.wait("disparity", stamp_ns)
         assert math.isnan(msg.f) and math.isnan(msg.t)
-        assert np.array_equal(float_map(msg.image), live.direct(left, right).disparity)
+        assert np.array_equal(float_map(msg.image), disparity_of(live.direct(left, right).disparity))
         cam.wait("uncertainty", stamp_ns)
 
         def shown() -> dict[str, str] | None:
@@ -65,7 +75,7 @@ def test_compressed_images_and_bad_or_missing_camera_info(live: Live) -> None:
     stamp_ns, left, right = send(3, "jpeg", camera_infos(T0 + 3 * 100_000_000, (H, W), FX, CX, CY, B))
     disparity = cam.wait("disparity", stamp_ns)
     assert (disparity.f, disparity.t) == (np.float32(FX), np.float32(B))
-    assert np.array_equal(float_map(disparity.image), live.direct(left, right).disparity)
+    assert np.array_equal(float_map(disparity.image), disparity_of(live.direct(left, right).disparity, 0.0, FX * B))
     points = unpack_points(bytes(cam.wait("points2", stamp_ns).data), H, W)
     assert np.array_equal(points["g"], decode(left)[:, :, 1])
     # Depth and points only for the calibrated frame (each topic arrives in order).
@@ -114,7 +124,7 @@ def test_bad_and_unpaired_frames_are_dropped_and_counted(live: Live) -> None:
     publish(image_message(left, "rgb8", at(7)), image_message(right, "rgb8", at(7)))
     disparity = cam.wait("disparity", at(7))
     assert math.isnan(disparity.f)  # this camera sends no camera_info
-    assert np.array_equal(float_map(disparity.image), live.direct(left, right).disparity)
+    assert np.array_equal(float_map(disparity.image), disparity_of(live.direct(left, right).disparity))
     expected = {
         "images_in": 13, "dropped_encoding": 4, "dropped_bad_image": 2, "images_unpaired": 3,
         "frames_in": 2, "dropped_size_mismatch": 1, "frames_out": 1, "failed": 0, "lost_in_transport": 0,
@@ -159,6 +169,61 @@ def test_stale_frames_are_skipped_and_approximate_stamps_pair(live: Live) -> Non
              lambda: f"{live.status(node)}")  # fmt: skip
 
 
+def test_depth_status_goes_unavailable_within_its_bound_and_comes_back(live: Live) -> None:
+    """The latched depth_status, what a navigation stack acts on: OK while frames are answered;
+    a service that stops answering (the proxy holds every byte) makes it ERROR "stalled" within
+    unavailable_after (1 s here, plus the 0.1 s watchdog and slack for 2 busy cores), OK again
+    with the next answer; a cut connection makes it ERROR "lost" at once, OK once reconnected."""
+    node = live.node("/live/status", unavailable_after=1.0, reconnect_max_backoff=2.0)
+    cam = live.harness.camera("/live/status", outputs=("disparity",))
+    cam.record_status()
+    live.ready(node, cam)
+    assert cam.wait_status("ok")[1] == 0
+    left, right = random_pair(H, W, 75)
+    infos = camera_infos(T0, (H, W), FX, CX, CY, B)
+    live.proxy.hold(True)
+    try:
+        sent = time.perf_counter()
+        cam.publish_pair(image_message(left, "rgb8", T0), image_message(right, "rgb8", T0), infos)
+        arrival, level, _, message = cam.wait_status("stalled", timeout=60)
+        assert level == 2 and message.startswith("depth unavailable: a frame has waited"), message
+        assert arrival - sent < 1.0 + 2.0, arrival - sent
+    finally:
+        live.proxy.hold(False)
+    cam.wait("disparity", T0)  # the held frame's answer, late
+    assert cam.wait_status("ok")[1] == 0
+    cut = time.perf_counter()
+    live.proxy.set_upstream(None)  # the connection closes under the node
+    try:
+        arrival, level, _, message = cam.wait_status("lost", timeout=60)
+        assert level == 2 and "depth unavailable: service" in message and arrival - cut < 3.0, (message, arrival - cut)
+    finally:
+        live.proxy.set_upstream(live.service.grpc_port)
+    cam.wait_status("ok", timeout=120)
+    stamp_ns = T0 + 100_000_000
+    cam.publish_pair(image_message(left, "rgb8", stamp_ns), image_message(right, "rgb8", stamp_ns),
+                     camera_infos(stamp_ns, (H, W), FX, CX, CY, B))  # fmt: skip
+    cam.wait("disparity", stamp_ns)
+
+
+def test_a_first_connection_is_a_warning_not_an_error(live: Live) -> None:
+    """A normal start connects: WARN with "connecting to ..." in /diagnostics and depth_status,
+    not ERROR (a service that accepts and does not answer yet holds the node there)."""
+    silent = socket.create_server(("127.0.0.1", 0))  # the kernel accepts; nobody answers
+    try:
+        target = f"127.0.0.1:{silent.getsockname()[1]}"
+        node = live.node("/live/connecting", target=target)
+        cam = live.harness.camera("/live/connecting", outputs=("disparity",))
+        cam.record_status()
+        status = wait_for(lambda: (s := live.status(node)).get("connection") == "connecting" and s, 60,
+                          lambda: f"{live.status(node)}\n{node.log()}")  # fmt: skip
+        assert status["_level"] == "1" and status["_message"].startswith(f"depth unavailable: connecting to {target}")
+        _, level, _, message = cam.wait_status("connecting")
+        assert level == 1 and message == f"depth unavailable: connecting to {target}"
+    finally:
+        silent.close()
+
+
 def test_the_node_survives_a_restart_of_the_service(live: Live) -> None:
     """The service stops (SIGTERM) and a new one starts behind the same target: the node keeps
     one pending pair while it is gone (bounded memory), reconnects with back-off, and its next
@@ -188,7 +253,8 @@ def test_the_node_survives_a_restart_of_the_service(live: Live) -> None:
     live.serve()
     last = T0 + 40 * 50_000_000
     after = float_map(cam.wait("disparity", last, timeout=180).image)  # the pending pair, sent on reconnection
-    assert np.array_equal(after, before) and np.array_equal(after, live.direct(left, right).disparity)
+    expected = disparity_of(live.direct(left, right).disparity, 0.0, FX * B)
+    assert np.array_equal(after, before) and np.array_equal(after, expected)
     status = wait_for(lambda: (s := live.status(node)).get("connections") == "2" and s, 60, "?")
     assert status["connection"] == "connected" and status["_level"] == "0"
     assert "(reconnected)" in node.log()
@@ -200,6 +266,8 @@ def test_bad_configuration_exits_2(ros_env: dict[str, str], tmp_path: Path) -> N
         "tls": ({"target": "127.0.0.1:1", "ca_file": str(tmp_path / "missing-ca.crt")}, "missing-ca.crt"),
         "transport": ({"plaintext": True, "image_transport": "theora"}, "image_transport must be one of"),
         "tls_and_plaintext": ({"plaintext": True, "cert_file": "/x.crt"}, "given for a plaintext connection"),
+        "range": ({"plaintext": True, "max_in_flight": 100}, "max_in_flight"),
+        "type": ({"plaintext": True, "timeout": "soon"}, "timeout"),
     }
     for name, (params, reason) in cases.items():
         node = NodeProcess(f"/bad/{name}", params, ros_env, tmp_path / f"{name}.log")

@@ -19,7 +19,16 @@ import pytest
 from service.client import StereoResult
 from service.ros2.cloud import unpack_points
 from tests.ros2.graph import CX, CY, FX, T0, B, H, Live, W
-from tests.ros2.support import OUTPUTS, Camera, camera_infos, counts, float_map, image_message, wait_for
+from tests.ros2.support import (
+    OUTPUTS,
+    Camera,
+    camera_infos,
+    counts,
+    disparity_of,
+    float_map,
+    image_message,
+    wait_for,
+)
 from tests.service.helpers import REPO, random_pair
 
 # ----------------------------------------------------------------------------- checks
@@ -35,20 +44,23 @@ def check_outputs(
     assert disparity.header.frame_id == "stereo_left_optical" and disparity.image.header.stamp == disparity.header.stamp
     d = float_map(disparity.image)
     assert direct.disparity is not None and direct.uncertainty is not None
-    expected = direct.disparity if doffs == 0 else (direct.disparity - np.float32(doffs)).astype(np.float32)
-    assert np.array_equal(d, expected)  # the service's answer, shifted by cx_l - cx_r
+    shifted = direct.disparity if doffs == 0 else (direct.disparity - np.float32(doffs)).astype(np.float32)
+    with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
+        z = np.float32(fx * baseline) / shifted  # Z = f·T / d
+    # A measurement: d > 0 before and after the shift, and a finite depth (a denormal disparity of
+    # random weights overflows). The DisparityImage marks the rest just below min_disparity.
+    measured = (direct.disparity > 0) & (shifted > 0) & np.isfinite(z)
+    assert np.array_equal(d, np.where(measured, shifted, np.float32(-doffs - 1)))  # the service's answer, shifted
+    assert np.array_equal(d, disparity_of(direct.disparity, doffs, fx * baseline))
     assert (disparity.f, disparity.t) == (np.float32(fx), np.float32(baseline))
     assert disparity.min_disparity == np.float32(-doffs) and disparity.max_disparity == np.float32(64 - doffs)
-    assert disparity.delta_d == np.spacing(np.float32(max(abs(doffs), abs(64 - doffs))))
+    assert disparity.delta_d == np.float32(1 / 16)
     roi = disparity.valid_window
     assert (roi.x_offset, roi.y_offset, roi.height, roi.width) == (0, 0, *d.shape)
     uncertainty = float_map(msgs["uncertainty"])
     assert np.array_equal(uncertainty, direct.uncertainty)
-    valid = (direct.disparity > 0) & (d > 0) & (direct.uncertainty <= np.float32(max_uncertainty))
+    valid = measured & (direct.uncertainty <= np.float32(max_uncertainty))
     assert valid.any() and not valid.all()  # the uncertainty limit cuts somewhere inside the image
-    with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
-        z = np.float32(fx * baseline) / d  # Z = f·T / d
-    valid &= np.isfinite(z)  # a denormal disparity (random weights) overflows: NaN, not +Inf
     depth = float_map(msgs["depth"])
     assert np.isnan(depth[~valid]).all() and np.array_equal(depth[valid], z[valid])
     cloud = msgs["points2"]

@@ -19,9 +19,9 @@ if (_why := rclpy_error()) is not None:
         raise ImportError(_why)
     pytest.skip(_why, allow_module_level=True)
 
-from service.ros2.camera import StereoCamera
+from cfnet_recordings.camera import StereoCamera
 from service.ros2.cloud import organised_points, unpack_points
-from service.ros2.outputs import MessageBuffers, disparity_image, float_image, point_cloud
+from service.ros2.outputs import MessageBuffers, depth_camera_info, disparity_image, float_image, point_cloud
 from tests.ros2.support import float_map, header
 
 CAM = StereoCamera(fx=200.0, fy=200.0, cx=80.0, cy=48.0, cx_right=90.0, baseline_m=0.1)
@@ -29,11 +29,12 @@ CAM = StereoCamera(fx=200.0, fy=200.0, cx=80.0, cy=48.0, cx_right=90.0, baseline
 
 def test_disparity_image_fields_and_invalid_marking() -> None:
     d = np.array([[1.0, 2.0], [3.0, 4.0]], dtype=np.float32)
-    invalid = np.array([[False, True], [False, False]])
+    valid = np.array([[True, False], [True, True]])
     buffers = MessageBuffers()
-    msg: Any = disparity_image(header(5), d, CAM, 64.0, invalid, buffers)
+    msg: Any = disparity_image(header(5), d, CAM, 64.0, valid, buffers)
     assert (msg.f, msg.t) == (np.float32(200.0), np.float32(0.1))
-    assert (msg.min_disparity, msg.max_disparity, msg.delta_d) == (10.0, 74.0, np.spacing(np.float32(74.0)))
+    assert (msg.min_disparity, msg.max_disparity, msg.delta_d) == (10.0, 74.0, 1 / 16)
+    assert (msg.max_disparity - msg.min_disparity) / msg.delta_d == 1024  # levels a consumer may count
     image = float_map(msg.image)
     assert image.tolist() == [[1.0, 9.0], [3.0, 4.0]]  # below min_disparity: invalid
     assert msg.image.data is buffers.get("disparity", (2, 2))[0]  # the buffer itself, not a copy
@@ -41,6 +42,14 @@ def test_disparity_image_fields_and_invalid_marking() -> None:
     unknown: Any = disparity_image(header(5), d, None, 64.0)
     assert math.isnan(unknown.f) and math.isnan(unknown.t) and unknown.min_disparity == 0.0
     assert np.array_equal(float_map(unknown.image), d)
+
+
+def test_depth_camera_info_is_the_rectified_left_camera() -> None:
+    info: Any = depth_camera_info(header(7), CAM, 96, 160)
+    assert info.header.stamp == header(7).stamp and (info.height, info.width) == (96, 160)
+    assert list(info.k) == [200.0, 0.0, 80.0, 0.0, 200.0, 48.0, 0.0, 0.0, 1.0]
+    assert list(info.p) == [200.0, 0.0, 80.0, 0.0, 0.0, 200.0, 48.0, 0.0, 0.0, 0.0, 1.0, 0.0]
+    assert list(info.d) == [0.0] * 5 and list(info.r) == [1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0]
 
 
 def test_float_image_and_point_cloud_layout() -> None:
@@ -118,19 +127,16 @@ def test_a_timer_publishing_as_the_context_shuts_down_is_not_a_crash(ros_env: di
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
 
-    from service.ros2.diagnostics import NodeStats
     from service.ros2.node import StereoDepthNode
 
     context = rclpy.Context()
     rclpy.init(context=context)
-    node = rclpy.create_node("shutdown_check", context=context)
+    node = StereoDepthNode(context=context)  # unconfigured: only its callback wrapper is used
     pub = node.create_publisher(DiagnosticArray, "/shutdown_check/diagnostics", 1)
-    stereo = object.__new__(StereoDepthNode)  # only what _timed and _shutting_down use
-    stereo.node, stereo.stats = node, NodeStats()
-    publish = stereo._timed(lambda: pub.publish(DiagnosticArray()))
+    publish = node._timed(lambda: pub.publish(DiagnosticArray()))
     try:
         publish()  # a live context: published
-        boom = stereo._timed(lambda: (_ for _ in ()).throw(RuntimeError("a real fault")))
+        boom = node._timed(lambda: (_ for _ in ()).throw(RuntimeError("a real fault")))
         with pytest.raises(RuntimeError, match="a real fault"):
             boom()  # while running, a fault is raised as it is
         context.shutdown()

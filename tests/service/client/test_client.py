@@ -101,6 +101,14 @@ def test_cli_one_pair_and_name_suffix_folder(server: ServiceProcess, tmp_path: P
     assert done.returncode == 1 and "b: error INVALID_ARGUMENT bad_image" in done.stdout, done.stdout
 
 
+def as_disparity_image(network: np.ndarray, doffs: float) -> np.ndarray:
+    """The DisparityImage of the network's map (px) for a rig of ``doffs = cx_l - cx_r``: minus
+    doffs, the pixels not > 0 before or after set to min_disparity - 1 (invalid), as the node."""
+    shifted = (network - np.float32(doffs)).astype(np.float32)
+    assert (network > 0).any() and not (network > 0).all()  # the fake model's map has zeros
+    return np.where((network > 0) & (shifted > 0), shifted, np.float32(-doffs - 1.0))
+
+
 def _read_bag(path: Path) -> dict[str, list[tuple[int, Any]]]:
     store = get_typestore(Stores.ROS2_HUMBLE)
     got: dict[str, list[tuple[int, Any]]] = {}
@@ -143,7 +151,8 @@ def test_cli_streams_a_bag_into_a_disparity_bag(server: ServiceProcess, tmp_path
         image = disparity.image
         assert (image.encoding, image.height, image.width, image.step) == ("32FC1", 64, 128, 512)
         d = np.frombuffer(image.data.tobytes(), "<f4").reshape(64, 128)
-        assert np.array_equal(d, left[..., 0].astype(np.float32))  # the service's map, bit for bit
+        # the service's map, bit for bit, where it is a measurement (d > 0); the rest below min_disparity
+        assert np.array_equal(d, as_disparity_image(left[..., 0].astype(np.float32), 0.0))
         u = np.frombuffer(uncertainty.data.tobytes(), "<f4").reshape(64, 128)
         assert uncertainty.encoding == "32FC1" and np.array_equal(u, right[..., 1].astype(np.float32))
 
@@ -161,7 +170,7 @@ def test_cli_bag_without_camera_info_warns_and_writes_nan(server: ServiceProcess
     for i, (_, disparity) in enumerate(written):
         assert np.isnan(disparity.f) and np.isnan(disparity.t)
         d = np.frombuffer(disparity.image.data.tobytes(), "<f4").reshape(64, 128)
-        assert np.array_equal(d, pair(300 + i)[0][..., 0].astype(np.float32))
+        assert np.array_equal(d, as_disparity_image(pair(300 + i)[0][..., 0].astype(np.float32), 0.0))
     done = _bag_cli(server, tmp_path / "run", tmp_path / "out2", "--focal-px", "650", "--baseline-m", "0.3")
     assert done.returncode == 0 and "unknown" not in done.stderr, done.stderr
     for _, disparity in _read_bag(tmp_path / "out2")["/cfnet/disparity"]:
@@ -182,16 +191,16 @@ def test_cli_bag_disparity_follows_the_node_conventions(server: ServiceProcess, 
     for i, (_, disparity) in enumerate(written):
         d = np.frombuffer(disparity.image.data.tobytes(), "<f4").reshape(64, 128)
         network = pair(300 + i)[0][..., 0].astype(np.float32)  # the fake model's answer
-        assert np.array_equal(d, network + np.float32(7.5))
+        assert np.array_equal(d, as_disparity_image(network, -7.5))
         assert (disparity.min_disparity, disparity.max_disparity) == (7.5, 71.5)
-        assert disparity.delta_d == np.spacing(np.float32(71.5))
+        assert disparity.delta_d == 1 / 16  # the node's: a step consumers may count levels by
     # Without CameraInfo the camera is unknown: no shift, the network's range.
     done = _bag_cli(server, tmp_path / "run", tmp_path / "plain")
     assert done.returncode == 0, done.stdout + done.stderr
     (_, first), _ = _read_bag(tmp_path / "plain")["/cfnet/disparity"]
-    assert (first.min_disparity, first.max_disparity, first.delta_d) == (0.0, 64.0, np.spacing(np.float32(64.0)))
+    assert (first.min_disparity, first.max_disparity, first.delta_d) == (0.0, 64.0, 1 / 16)
     d = np.frombuffer(first.image.data.tobytes(), "<f4").reshape(64, 128)
-    assert np.array_equal(d, pair(300)[0][..., 0].astype(np.float32))
+    assert np.array_equal(d, as_disparity_image(pair(300)[0][..., 0].astype(np.float32), 0.0))
 
 
 @pytest.mark.parametrize("transport", ["grpc-stream", "grpc-unary"])
