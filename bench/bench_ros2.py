@@ -203,10 +203,13 @@ def scenario(harness: Harness, env: dict[str, str], tmp: Path, name: str, target
         latencies = []
         warmup = 5
         start: dict[str, Any] = {}
+        stamp_ns = 0
         for i in range(warmup + frames):
             if i == warmup:
                 start = snapshot(harness, node, warmup)
-            stamp_ns = 1_700_000_000_000_000_000 + i * 100_000_000
+            # The wall clock, as a camera driver stamps: the node's stamp_age is then the time from
+            # the camera's stamp to the node's publishing, on this machine's one clock.
+            stamp_ns = max(stamp_ns + 1, time.time_ns())
             infos = camera_infos(stamp_ns, (height, width), 500.0, width / 2, height / 2, 0.1)
             images = image_message(left, "rgb8", stamp_ns), image_message(right, "rgb8", stamp_ns)
             t0 = time.perf_counter()
@@ -232,8 +235,9 @@ def scenario(harness: Harness, env: dict[str, str], tmp: Path, name: str, target
         "scenario": name, "frames": frames, "node_cpu_ms": (end["process"] - start["process"]) / frames * 1e3,
         "end_to_end_p50_ms": float(np.percentile(lat, 50)), "end_to_end_p90_ms": float(np.percentile(lat, 90)),
     }  # fmt: skip
-    for stage in ("convert", "outputs", "publish", "round_trip", "callback"):
-        row[f"{stage}_p50_ms"] = float(status[f"{stage}_p50_ms"])
+    for stage in ("convert", "outputs", "publish", "round_trip", "callback", "to_link", "to_publisher", "stamp_age"):
+        # (a node without this timing, --before: NaN)
+        row[f"{stage}_p50_ms"] = float(status.get(f"{stage}_p50_ms", "nan"))
     # what the node (and DDS on both sides) adds to the service's round trip
     row["node_added_p50_ms"] = row["end_to_end_p50_ms"] - row["round_trip_p50_ms"]
     row["callback_max_ms"] = float(status["callback_max_ms"])
@@ -366,7 +370,9 @@ def main() -> int:
                 configs = CONFIGS if profile == "shm" else CONFIGS[-1:]
                 for k in range(args.repeat):
                     for config, outputs in configs:
-                        for label, repo in nodes.items():  # before and after back to back: the same load
+                        # before and after back to back (the same load), in turn first
+                        order = list(nodes.items())
+                        for label, repo in order[::-1] if k % 2 else order:
                             name = f"{label}{profile}_{config}"
                             row = scenario(harness, env, tmp, f"{name}_{k}", stand_in.target, outputs, *size, repo=repo)
                             runs.setdefault(name, []).append({**row, "scenario": name})
@@ -394,7 +400,9 @@ def main() -> int:
     for row in rows:
         detail = ", ".join(f"{k} {v:.2f}" for k, v in row["cpu_ms"].items())
         print(f"{row['scenario']}: CPU ms per frame: {detail}; wall p50: convert {row['convert_p50_ms']:.2f}, "
-              f"outputs {row['outputs_p50_ms']:.2f}, publish {row['publish_p50_ms']:.2f}")  # fmt: skip
+              f"to link {row['to_link_p50_ms']:.2f}, to publisher {row['to_publisher_p50_ms']:.2f}, "
+              f"outputs {row['outputs_p50_ms']:.2f}, publish {row['publish_p50_ms']:.2f}, "
+              f"stamp age {row['stamp_age_p50_ms']:.2f}")  # fmt: skip
     for label, row in slow.items():
         print(f"{label}slow service ({row['service_s']} s a frame, 10 Hz camera): {row['frames_in']} in, "
               f"{row['frames_out']} out, {row['skipped']} skipped; executor callbacks p50 "

@@ -71,7 +71,10 @@ def measured(disparity: np.ndarray, adjusted: np.ndarray, focal_baseline: float 
 def mark_invalid(values: np.ndarray, valid: np.ndarray, value: float) -> None:
     """``values[~valid] = value`` for a float32 array, in place and branch-free: a masked
     assignment is several times slower for an irregular mask (as a validity mask is), so the bits
-    are kept where valid and ``value``'s OR-ed in where not."""
+    are kept where valid and ``value``'s OR-ed in where not. Nothing to write (the usual frame of a
+    soft-argmin network, whose disparities are all > 0) costs one look at the mask."""
+    if valid.all():
+        return
     bits = values.view(np.uint32)
     keep = np.multiply(valid, np.uint32(0xFFFFFFFF), dtype=np.uint32)
     np.bitwise_and(bits, keep, out=bits)

@@ -62,8 +62,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         # collector's reach, an occasional full collection no longer holds the GIL for ~30 ms.
         gc.freeze()
         with contextlib.suppress(KeyboardInterrupt, ExternalShutdownException):  # SIGINT, SIGTERM
-            while rclpy.ok() and not node.finalized:  # the shutdown transition ends the process
-                executor.spin_once(timeout_sec=0.5)
+            # The shutdown transition ends the process: it is a service call, so spin_once returns
+            # right after it. No timeout: with one, rclpy makes a timer for every wait.
+            while rclpy.ok() and not node.finalized:
+                executor.spin_once()
         return 0
     finally:
         if node is not None:

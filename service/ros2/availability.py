@@ -18,9 +18,10 @@ cause          level  when
 ``failing``    ERROR  the service answers with errors (the last answer was one)
 =============  =====  ===========================================================================
 
-So depth goes unavailable within ``unavailable_after`` of a frame the service stops answering,
-and at once when the connection drops; it comes back with the next good answer. The bound is
-wall time (the service runs in real time whatever ``/clock`` says). Pure Python, no ROS.
+So depth goes unavailable within ``unavailable_after`` of a frame the service stops answering
+(the bridge's loop times each frame sent: no periodic wake-up), and at once when the connection
+drops; it comes back with the next good answer. The bound is wall time (the service runs in real
+time whatever ``/clock`` says). Pure Python, no ROS.
 """
 
 from __future__ import annotations
@@ -61,7 +62,7 @@ def depth_status(
             return DepthStatus(WARN, "connecting", f"depth unavailable: connecting to {target}")
         why = f": {link.last_error}" if link.last_error else ""
         return DepthStatus(ERROR, "lost", f"depth unavailable: service {link.state.value}{why}")
-    if link.waiting_s > unavailable_after_s:
+    if link.waiting_s >= unavailable_after_s:
         return DepthStatus(
             ERROR, "stalled", f"depth unavailable: a frame has waited {link.waiting_s:.1f} s for the service "
             f"(more than unavailable_after = {unavailable_after_s:g} s)",

@@ -80,7 +80,8 @@ class BridgeStatus:
 class ServiceBridge:
     """See the module. ``on_result(job, result)`` runs in a worker thread, one answer at a time;
     ``on_skipped(job)`` and ``on_lost(jobs, why)`` run in the bridge's loop thread; ``on_state``
-    gets each change of :class:`ConnectionState` with a message, for the node's log."""
+    gets each change of :class:`ConnectionState` with a message, for the node's log; ``on_stall()``
+    (loop thread) when a frame is still unanswered ``stall_after_s`` (wall time) after it was sent."""
 
     def __init__(
         self,
@@ -89,9 +90,12 @@ class ServiceBridge:
         on_skipped: Callable[[Job], None],
         on_lost: Callable[[list[Job], str], None],
         on_state: Callable[[ConnectionState, str], None],
+        on_stall: Callable[[], None] | None = None,
+        stall_after_s: float = 1.0,
     ) -> None:
         self.config = config
         self._on_result, self._on_skipped, self._on_lost, self._on_state = on_result, on_skipped, on_lost, on_state
+        self._on_stall, self.stall_after_s = on_stall, stall_after_s
         self._lock = threading.Lock()
         self._state = ConnectionState.STARTING
         self._last_error = ""
@@ -192,6 +196,13 @@ class ServiceBridge:
                 self._on_skipped(self._mailbox)
                 self._mailbox = None
 
+    def _check_stall(self, job: Job) -> None:
+        """``on_stall`` when ``job`` is still unanswered ``stall_after_s`` after it was sent."""
+        with self._lock:  # by identity: a Job's == would compare its frames' pixels
+            waiting = any(j is job for j in self._in_flight)
+        if waiting and self._on_stall is not None:
+            self._on_stall()
+
     def _put(self, job: Job) -> None:
         assert self._wake is not None
         old, self._mailbox = self._mailbox, job
@@ -211,7 +222,7 @@ class ServiceBridge:
 
         grpc.aio may keep reading a failed call's request iterator for a while: a generator
         whose session ended must not take the next session's pairs, so it checks its session."""
-        assert self._wake is not None
+        assert self._wake is not None and self._loop is not None
         while True:
             while self._mailbox is None or len(self._in_flight) >= self.config.max_in_flight:
                 if session != self._session_id:
@@ -224,6 +235,8 @@ class ServiceBridge:
             job.sent = time.perf_counter()
             with self._lock:
                 self._in_flight.append(job)
+            if self._on_stall is not None:  # a timer of this loop: no periodic wake-up anywhere
+                self._loop.call_later(self.stall_after_s, self._check_stall, job)
             yield job.frame
 
     async def _session(self) -> bool:

@@ -18,7 +18,9 @@ Frames are counted where they end, so that (once nothing is in flight)
 
 Timings (ms, p50/p90/max over the last 200): the service's round trip (sent to answered), and
 what the node itself spends per frame: converting the two images, making the outputs (disparity,
-depth, cloud) and publishing them; ``stamp_age``: the node clock at publishing minus the image
+depth, cloud) and publishing them; the hand-overs between the node's threads (``to_link``: a pair
+made to its request on the stream, ``to_publisher``: an answer read to its publishing starting);
+``stamp_age``: the node clock at publishing minus the image
 stamp (what a consumer's view is behind the camera, the sensor-to-output latency when the clocks
 agree); ``callback_*`` are the executor's callbacks, which stay short because none waits for the
 service (``callback_max_ever_ms``: since start, first calls included). Rates (Hz, over the last
@@ -61,7 +63,7 @@ COUNTERS = (
     "dropped_waiting",
     "lost_in_transport",
 )
-TIMINGS = ("round_trip", "convert", "outputs", "publish", "stamp_age", "callback")
+TIMINGS = ("round_trip", "to_link", "to_publisher", "convert", "outputs", "publish", "stamp_age", "callback")
 #: The counters that rates are given for: value name -> counter.
 RATES = {"rate_images_hz": "images_in", "rate_in_hz": "pairs", "rate_out_hz": "out"}
 

@@ -9,7 +9,8 @@ set``), which is how a robot brings its stack up in order. Transitions:
   TLS files that cannot work fail the transition with the reason), create the output publishers
   and the diagnostics;
 * **activate**: connect to the service and publish; the inputs are subscribed while an output
-  has a subscriber (:mod:`service.ros2.inputs`: nothing is received or decoded for nobody);
+  has a subscriber (looked at every 0.5 s, and on every pair: :mod:`service.ros2.inputs`, nothing
+  is received or decoded for nobody);
 * **deactivate**: unsubscribe, drop the pairs waiting for camera_info, close the connection,
   stop publishing; **cleanup** releases the publishers and timers; **shutdown** releases
   everything from any state (the process then exits).
@@ -70,8 +71,8 @@ from service.ros2.inputs import Inputs, Pair
 from service.ros2.publishing import OUTPUT_TYPES, AnswerPublisher, PairContext
 
 NODE_NAME = "cfnet_stereo"
-#: How often (s, wall time) the depth status looks at frames waiting for their answer.
-WATCHDOG_PERIOD_S = 0.1
+#: How often (s, wall time) the node looks whether its outputs have subscribers (lazy inputs).
+LISTENERS_PERIOD_S = 0.5
 
 _TYPES = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,
           float: ParameterType.PARAMETER_DOUBLE, str: ParameterType.PARAMETER_STRING}  # fmt: skip
@@ -177,18 +178,18 @@ class StereoDepthNode(LifecycleNode):
                 history=HistoryPolicy.KEEP_LAST, depth=2,
                 reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE,
             )  # fmt: skip
-            # matched: the inputs follow whether anyone listens (the only event handler kept)
-            events = PublisherEventCallbacks(matched=self._on_matched, use_default_callbacks=False)
             self.outputs[name] = self.create_lifecycle_publisher(
-                msg_type, name, qos_out, event_callbacks=events,
+                msg_type, name, qos_out, event_callbacks=PublisherEventCallbacks(use_default_callbacks=False),
                 qos_overriding_options=QoSOverridingOptions.with_default_policies(),
             )  # fmt: skip
         self.answers = AnswerPublisher(self.outputs, self.stats, self._now_ns)
         self.inputs = Inputs(self, config.sync, config.image_transport, self.stats, self._timed, self._on_pairs)
         self._node_timers["diagnostics"] = self._diagnostics_timer(config.diagnostics_period_s)
-        steady = Clock(clock_type=ClockType.STEADY_TIME)  # the service's time, not /clock's
-        watchdog = self._timed(self._update_status)
-        self._node_timers["watchdog"] = self.create_timer(WATCHDOG_PERIOD_S, watchdog, clock=steady)
+        # Whether anyone listens, looked at twice a second on the wall clock (a paused /clock must
+        # not keep the inputs away): matched events would do it at once, but each output's handler
+        # is one more waitable the executor checks on every wake (~11 µs each, ~5 wakes a frame).
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._node_timers["listeners"] = self.create_timer(LISTENERS_PERIOD_S, self._update_inputs, clock=steady)
         return super().on_configure(state)
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -251,7 +252,13 @@ class StereoDepthNode(LifecycleNode):
         return self.create_timer(period_s, self._timed(self.publish_diagnostics))  # the node's clock
 
     def _new_bridge(self, service: ServiceConfig) -> ServiceBridge:
-        bridge = ServiceBridge(service, self._on_result, self._on_skipped, self._on_lost, self._on_state)
+        assert self.config is not None
+        # A frame unanswered after unavailable_after makes the depth status "stalled": timed by
+        # the bridge's own loop (wall time), so no timer wakes the executor to look.
+        bridge = ServiceBridge(
+            service, self._on_result, self._on_skipped, self._on_lost, self._on_state,
+            on_stall=self._update_status, stall_after_s=self.config.unavailable_after_s,
+        )  # fmt: skip
         bridge.start()
         return bridge
 
@@ -284,6 +291,8 @@ class StereoDepthNode(LifecycleNode):
                 self.bridge = self._new_bridge(new.service)
         elif new.service != old.service and self.bridge is not None:
             self.bridge.update(new.service)
+        if self.bridge is not None:
+            self.bridge.stall_after_s = new.unavailable_after_s
         if self.inputs is not None:
             if new.sync != old.sync:
                 self.inputs.set_sync(new.sync)
@@ -324,11 +333,8 @@ class StereoDepthNode(LifecycleNode):
     def _listened(self) -> bool:
         return any(pub.get_subscription_count() for pub in self.outputs.values())
 
-    def _on_matched(self, info: Any) -> None:
-        self._update_inputs()
-
     def _update_inputs(self) -> None:
-        """Inputs subscribed while active and an output has a subscriber (stereo_image_proc's way)."""
+        """Inputs subscribed while active and an output has a subscriber (stereo_image_proc's rule)."""
         if self.inputs is None:
             return
         if self._active and self._listened():
@@ -364,7 +370,8 @@ class StereoDepthNode(LifecycleNode):
         camera = self._camera(pair)
         bridge, config = self.bridge, self.config
         if bridge is None or config is None or not self._listened():
-            self.stats.add("idle")  # nobody listens (the inputs are about to go): spare the service
+            self.stats.add("idle")  # nobody listens any more: spare the service, drop the inputs now
+            self._update_inputs()
             return
         self.stats.time("convert", pair.left.convert_s + pair.right.convert_s)
         frame = Frame(
@@ -447,6 +454,8 @@ class StereoDepthNode(LifecycleNode):
     def _answer(self, job: Job, result: StereoResult) -> None:
         self.stats.add("answered")
         self.stats.time("round_trip", job.answered - job.sent)
+        self.stats.time("to_link", job.sent - job.made)
+        self.stats.time("to_publisher", time.perf_counter() - job.answered)
         if result.status == "skipped":
             self.stats.add("skipped_service")
             return
@@ -460,8 +469,8 @@ class StereoDepthNode(LifecycleNode):
                 throttle_duration_sec=10.0,
             )
             return
-        if self._failing:
-            self._failing = ""
+        if self._failing or (self._status is not None and not self._status.available):
+            self._failing = ""  # a good answer: no longer failing, or stalled
             self._update_status()
         if config is None or answers is None or bridge is None:
             return

@@ -129,3 +129,30 @@ def test_a_stopped_service_is_reconnected(tmp_path: Path, proxy: TcpProxy) -> No
         first.stop()
         if second is not None:
             second.stop()
+
+
+def test_a_frame_unanswered_too_long_is_reported_once_and_a_quick_one_never(tmp_path: Path, proxy: TcpProxy) -> None:
+    """on_stall: called from the link's loop when a frame is still unanswered stall_after_s after
+    it was sent (the depth status's "stalled"), with two frames in flight (identity, not ==)."""
+    service = start(tmp_path, "slow", delay="1.5")
+    proxy.set_upstream(service.grpc_port)
+    rec = Recorder()
+    stalls: list[float] = []
+    config = ServiceConfig(target=proxy.target, plaintext=True, max_in_flight=2)
+    bridge = ServiceBridge(config, rec.result, rec.skip, rec.lose, rec.state,
+                           on_stall=lambda: stalls.append(bridge.status().waiting_s), stall_after_s=0.5)  # fmt: skip
+    bridge.start()
+    try:
+        wait_for(lambda: bridge.status().state == ConnectionState.CONNECTED, 60, "never connected")
+        bridge.submit(job(40))
+        wait_for(lambda: bridge.status().in_flight == 1, 30, "job 40 not sent")
+        bridge.submit(job(41))
+        wait_for(lambda: len(rec.results) == 2, 60, "no answers")
+        assert len(stalls) == 2 and all(s >= 0.5 for s in stalls), stalls  # each frame once, after 0.5 s
+        bridge.stall_after_s = 5.0
+        bridge.submit(job(42))
+        wait_for(lambda: len(rec.results) == 3, 60, "no third answer")
+        assert len(stalls) == 2  # answered within its 5 s: no stall
+    finally:
+        bridge.stop()
+        service.stop()

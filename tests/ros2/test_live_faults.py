@@ -172,7 +172,7 @@ def test_stale_frames_are_skipped_and_approximate_stamps_pair(live: Live) -> Non
 def test_depth_status_goes_unavailable_within_its_bound_and_comes_back(live: Live) -> None:
     """The latched depth_status, what a navigation stack acts on: OK while frames are answered;
     a service that stops answering (the proxy holds every byte) makes it ERROR "stalled" within
-    unavailable_after (1 s here, plus the 0.1 s watchdog and slack for 2 busy cores), OK again
+    unavailable_after (1 s here, plus slack for 2 busy cores), OK again
     with the next answer; a cut connection makes it ERROR "lost" at once, OK once reconnected."""
     node = live.node("/live/status", unavailable_after=1.0, reconnect_max_backoff=2.0)
     cam = live.harness.camera("/live/status", outputs=("disparity",))

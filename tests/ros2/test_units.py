@@ -231,6 +231,7 @@ def test_depth_is_unavailable_when_the_service_is_not_there_or_not_answering() -
     assert cause(True, link(ConnectionState.RECONNECTING), "t", "", 1.0) == (2, "lost")
     assert cause(True, link(ConnectionState.FAILED, connections=0), "t", "", 1.0) == (2, "failed")
     assert cause(True, link(ConnectionState.CONNECTED, waiting_s=1.5), "t", "", 1.0) == (2, "stalled")
+    assert cause(True, link(ConnectionState.CONNECTED, waiting_s=1.0), "t", "", 1.0) == (2, "stalled")
     assert cause(True, link(ConnectionState.CONNECTED, waiting_s=0.5), "t", "", 1.0) == (0, "ok")
     assert cause(True, link(ConnectionState.CONNECTED), "t", "INTERNAL worker_failed", 1.0) == (2, "failing")
     ok = depth_status(True, link(ConnectionState.CONNECTED), "t", "", 1.0)
