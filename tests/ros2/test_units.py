@@ -285,7 +285,7 @@ def test_the_node_imports_only_the_client_and_ros() -> None:
                "service.ros2.__main__"]  # fmt: skip
     if rclpy_error() is None:
         modules += ["service.ros2.node", "service.ros2.outputs", "service.ros2.inputs", "service.ros2.publishing"]
-    rooms = ("service.ros2", "service.client", "service.wire", "service.pb", "cfnet_recordings")
+    rooms = ("service.ros2", "service.client", "service.wire", "cfnet_recordings")
     packages = ("service", "model", "cfnet_geometry", "cfnet_recordings")
     server_stack = ("torch", "fastapi", "uvicorn", "starlette", "pydantic", "prometheus_client")
     code = (
