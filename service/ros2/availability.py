@@ -11,7 +11,7 @@ cause          level  when
 =============  =====  ===========================================================================
 ``ok``         OK     connected, and every frame in flight answered within ``unavailable_after``
 ``inactive``   WARN   the node is not active (unconfigured, inactive: a lifecycle manager's call)
-``connecting`` WARN   the first connection is being made (a normal start)
+``connecting`` WARN   no connection yet, within ``connect_timeout_s`` (10 s) of the start (a normal start)
 ``failed``     ERROR  the TLS settings cannot work (no retry helps)
 ``lost``       ERROR  the service is unreachable, stopped or restarting (the link reconnects)
 ``stalled``    ERROR  a frame has waited longer than ``unavailable_after`` for its answer
@@ -58,8 +58,9 @@ def depth_status(
     if link.state == ConnectionState.FAILED:
         return DepthStatus(ERROR, "failed", f"depth unavailable: the service settings cannot work: {link.last_error}")
     if link.state != ConnectionState.CONNECTED:
-        if link.connections == 0 and link.state in (ConnectionState.STARTING, ConnectionState.CONNECTING):
-            return DepthStatus(WARN, "connecting", f"depth unavailable: connecting to {target}")
+        if link.first_connecting:  # a service started with the node refuses the first attempts
+            not_yet = f" (not yet: {link.last_error})" if link.last_error else ""
+            return DepthStatus(WARN, "connecting", f"depth unavailable: connecting to {target}{not_yet}")
         why = f": {link.last_error}" if link.last_error else ""
         return DepthStatus(ERROR, "lost", f"depth unavailable: service {link.state.value}{why}")
     if link.waiting_s >= unavailable_after_s:

@@ -75,13 +75,18 @@ class BridgeStatus:
     loop_cpu_s: float = 0.0
     #: seconds the oldest frame in flight has waited for its answer (0: none in flight)
     waiting_s: float = 0.0
+    #: no connection made yet, within ``connect_timeout_s`` of the start: a normal start (a service
+    #: that comes up with the node refuses the first attempts)
+    first_connecting: bool = False
 
 
 class ServiceBridge:
     """See the module. ``on_result(job, result)`` runs in a worker thread, one answer at a time;
     ``on_skipped(job)`` and ``on_lost(jobs, why)`` run in the bridge's loop thread; ``on_state``
     gets each change of :class:`ConnectionState` with a message, for the node's log; ``on_stall()``
-    (loop thread) when a frame is still unanswered ``stall_after_s`` (wall time) after it was sent."""
+    (loop thread) when a frame is still unanswered ``stall_after_s`` (wall time) after it was sent,
+    and when ``connect_timeout_s`` have passed since the start without a connection (the start's
+    grace is over: :attr:`BridgeStatus.first_connecting` turns false)."""
 
     def __init__(
         self,
@@ -109,6 +114,7 @@ class ServiceBridge:
         self._wake: asyncio.Event | None = None
         self._task: asyncio.Task[None] | None = None
         self._ready = threading.Event()
+        self._started = time.perf_counter()
         # One thread publishes the answers in order; the loop stays free for the stream.
         self._publisher = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cfnet-ros2-publish")
         self._thread = threading.Thread(target=self._run_thread, name="cfnet-ros2-service", daemon=True)
@@ -116,6 +122,7 @@ class ServiceBridge:
     # ------------------------------------------------------------------ executor side
 
     def start(self) -> None:
+        self._started = time.perf_counter()
         self._thread.start()
         self._ready.wait()
 
@@ -144,6 +151,9 @@ class ServiceBridge:
     def status(self) -> BridgeStatus:
         with self._lock:
             oldest = self._in_flight[0].sent if self._in_flight else None
+            starting = self._connections == 0 and self._state in (
+                ConnectionState.STARTING, ConnectionState.CONNECTING, ConnectionState.RECONNECTING,
+            ) and time.perf_counter() - self._started < self.config.connect_timeout_s  # fmt: skip
             return BridgeStatus(
                 state=self._state,
                 last_error=self._last_error,
@@ -155,6 +165,7 @@ class ServiceBridge:
                 connections=self._connections,
                 loop_cpu_s=self._loop_cpu_s,
                 waiting_s=0.0 if oldest is None else time.perf_counter() - oldest,
+                first_connecting=starting,
             )
 
     def stop(self, timeout: float = 10.0) -> None:
@@ -177,6 +188,8 @@ class ServiceBridge:
         self._wake = asyncio.Event()
         self._task = asyncio.current_task()
         self._ready.set()
+        grace = self.config.connect_timeout_s - (time.perf_counter() - self._started)
+        self._loop.call_later(max(grace, 0.0), self._start_over)
         backoff = self.config.reconnect_initial_s
         try:
             while True:
@@ -201,6 +214,13 @@ class ServiceBridge:
         with self._lock:  # by identity: a Job's == would compare its frames' pixels
             waiting = any(j is job for j in self._in_flight)
         if waiting and self._on_stall is not None:
+            self._on_stall()
+
+    def _start_over(self) -> None:
+        """``on_stall`` when the start's grace ends without a connection (no longer "connecting")."""
+        with self._lock:
+            never = self._connections == 0
+        if never and self._on_stall is not None:
             self._on_stall()
 
     def _put(self, job: Job) -> None:

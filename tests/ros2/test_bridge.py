@@ -156,3 +156,33 @@ def test_a_frame_unanswered_too_long_is_reported_once_and_a_quick_one_never(tmp_
     finally:
         bridge.stop()
         service.stop()
+
+
+def test_refused_first_attempts_are_a_start_until_the_grace_ends() -> None:
+    """A service started with the node refuses the first attempts: first_connecting stays true
+    (the depth status's WARN "connecting") while the link retries, until connect_timeout_s pass
+    without a connection; then on_stall tells the node once, and it is false."""
+    import socket
+    import time
+
+    with socket.create_server(("127.0.0.1", 0)) as probe:
+        refused = f"127.0.0.1:{probe.getsockname()[1]}"  # closed again: nothing listens there
+    rec = Recorder()
+    ends: list[float] = []
+    config = ServiceConfig(target=refused, plaintext=True, reconnect_initial_s=0.2, reconnect_max_s=0.4,
+                           connect_timeout_s=3.0)  # fmt: skip
+    bridge = ServiceBridge(config, rec.result, rec.skip, rec.lose, rec.state,
+                           on_stall=lambda: ends.append(time.perf_counter()))  # fmt: skip
+    started = time.perf_counter()
+    bridge.start()
+    try:
+        wait_for(lambda: ConnectionState.RECONNECTING in rec.states, 30, "no refused attempt")
+        status = bridge.status()
+        assert status.connections == 0 and "UNAVAILABLE" in status.last_error, status
+        assert status.first_connecting or time.perf_counter() - started >= 3.0
+        wait_for(lambda: ends, 30, "the grace's end was not reported")
+        assert ends[0] - started >= 3.0 - 0.05 and not bridge.status().first_connecting
+        time.sleep(0.5)
+        assert len(ends) == 1
+    finally:
+        bridge.stop()

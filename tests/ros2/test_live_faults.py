@@ -208,7 +208,11 @@ def test_depth_status_goes_unavailable_within_its_bound_and_comes_back(live: Liv
 
 def test_a_first_connection_is_a_warning_not_an_error(live: Live) -> None:
     """A normal start connects: WARN with "connecting to ..." in /diagnostics and depth_status,
-    not ERROR (a service that accepts and does not answer yet holds the node there)."""
+    not ERROR, whether the service accepts and does not answer yet, or refuses (a service started
+    with the node is not listening yet); only when the start's grace (connect_timeout_s, 10 s)
+    ends without a connection does depth_status say ERROR "lost"."""
+    from service.ros2.config import ServiceConfig
+
     silent = socket.create_server(("127.0.0.1", 0))  # the kernel accepts; nobody answers
     try:
         target = f"127.0.0.1:{silent.getsockname()[1]}"
@@ -222,6 +226,22 @@ def test_a_first_connection_is_a_warning_not_an_error(live: Live) -> None:
         assert level == 1 and message == f"depth unavailable: connecting to {target}"
     finally:
         silent.close()
+
+    with socket.create_server(("127.0.0.1", 0)) as probe:
+        refused = f"127.0.0.1:{probe.getsockname()[1]}"  # closed again: nothing listens there
+    node = live.node("/live/refused", target=refused, reconnect_max_backoff=1.0)
+    cam = live.harness.camera("/live/refused", outputs=("disparity",))
+    cam.record_status()
+    status = wait_for(lambda: (s := live.status(node)).get("connection") == "reconnecting" and s, 60,
+                      lambda: f"{live.status(node)}\n{node.log()}")  # fmt: skip
+    assert status["_level"] == "1" and "(not yet: " in status["_message"], status  # refused, and still a start
+    first, level, _, _ = cam.wait_status("connecting")
+    assert level == 1
+    ended, level, _, message = cam.wait_status("lost", timeout=120)
+    assert level == 2 and message.startswith("depth unavailable: service"), message
+    grace = ServiceConfig().connect_timeout_s
+    assert ended - first >= grace - 2.0, ended - first  # not before the grace (the first status is ~at the start)
+    wait_for(lambda: live.status(node).get("_level") == "2", 30, lambda: f"{live.status(node)}")
 
 
 def test_the_node_survives_a_restart_of_the_service(live: Live) -> None:

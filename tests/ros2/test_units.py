@@ -218,15 +218,21 @@ def test_depth_is_unavailable_when_the_service_is_not_there_or_not_answering() -
     from service.ros2.availability import depth_status
     from service.ros2.bridge import BridgeStatus, ConnectionState
 
-    def link(state: ConnectionState, connections: int = 1, waiting_s: float = 0.0) -> BridgeStatus:
-        return BridgeStatus(state, "UNAVAILABLE: gone", "w", False, 64.0, 0, 0, connections, waiting_s=waiting_s)
+    def link(state: ConnectionState, connections: int = 1, waiting_s: float = 0.0, first: bool = False) -> BridgeStatus:
+        return BridgeStatus(state, "UNAVAILABLE: gone", "w", False, 64.0, 0, 0, connections, waiting_s=waiting_s,
+                            first_connecting=first)  # fmt: skip
 
     def cause(*args: Any) -> tuple[int, str]:
         status = depth_status(*args)
         return status.level, status.cause
 
     assert cause(False, None, "t", "", 1.0) == (1, "inactive")
-    assert cause(True, link(ConnectionState.CONNECTING, connections=0), "t", "", 1.0) == (1, "connecting")
+    assert cause(True, link(ConnectionState.CONNECTING, connections=0, first=True), "t", "", 1.0) == (1, "connecting")
+    # refused at the start (a service started with the node): still connecting, until the grace ends
+    starting = depth_status(True, link(ConnectionState.RECONNECTING, connections=0, first=True), "t", "", 1.0)
+    assert (starting.level, starting.cause) == (1, "connecting")
+    assert starting.message == "depth unavailable: connecting to t (not yet: UNAVAILABLE: gone)"
+    assert cause(True, link(ConnectionState.RECONNECTING, connections=0), "t", "", 1.0) == (2, "lost")
     assert cause(True, link(ConnectionState.CONNECTING, connections=1), "t", "", 1.0) == (2, "lost")
     assert cause(True, link(ConnectionState.RECONNECTING), "t", "", 1.0) == (2, "lost")
     assert cause(True, link(ConnectionState.FAILED, connections=0), "t", "", 1.0) == (2, "failed")
