@@ -113,7 +113,8 @@ def test_pairing_diagnostics_and_max_age_follow_a_paused_simulated_clock(live: L
     """use_sim_time with a paused /clock: a pair waiting camera_info_wait (1 s of the node's
     clock) stays held however long the wall clock runs, and comes out when /clock moves past its
     deadline (1.5 s later: within max_age, which compares the stamp with /clock too, as a pair
-    stamped 10 s before /clock shows); diagnostics are stamped with /clock's time."""
+    stamped 10 s before /clock shows); diagnostics are stamped with /clock's time, and the
+    frame's stamp age in them is /clock's (1.5 s), not the wall clock's."""
     sim = SimClock(live, 100 * 1_000_000_000)
     try:
         node = live.node("/live/sim", use_sim_time=True, camera_info_wait=1.0, max_age=5.0)
@@ -133,6 +134,9 @@ def test_pairing_diagnostics_and_max_age_follow_a_paused_simulated_clock(live: L
         status = wait_for(lambda: (s := live.status(node)).get("_stamp_ns") == moved and s, 30,
                           lambda: f"diagnostics stamped {live.status(node).get('_stamp_ns')}, not {moved}")  # fmt: skip
         assert status["frames_out"] == "1"
+        # its stamp age is /clock's too: published when /clock read 1.5 s past the (paused) stamp
+        assert status["stamp_age_p50_ms"] == "1500.000", status
+        assert {"rate_images_hz", "rate_in_hz", "rate_out_hz"} <= set(status)
         # max_age 5 s of /clock: a pair stamped 10 s before it is answered but dropped, a fresh one is not.
         now = paused + 1_700_000_000
         send(cam, now - 10_000_000_000, 111, infos=False)
