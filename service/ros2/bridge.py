@@ -73,12 +73,20 @@ class BridgeStatus:
     connections: int
     #: CPU seconds the loop thread has used (requests, answers, gRPC's Python side)
     loop_cpu_s: float = 0.0
+    #: seconds the oldest frame in flight has waited for its answer (0: none in flight)
+    waiting_s: float = 0.0
+    #: no connection made yet, within ``connect_timeout_s`` of the start: a normal start (a service
+    #: that comes up with the node refuses the first attempts)
+    first_connecting: bool = False
 
 
 class ServiceBridge:
     """See the module. ``on_result(job, result)`` runs in a worker thread, one answer at a time;
     ``on_skipped(job)`` and ``on_lost(jobs, why)`` run in the bridge's loop thread; ``on_state``
-    gets each change of :class:`ConnectionState` with a message, for the node's log."""
+    gets each change of :class:`ConnectionState` with a message, for the node's log; ``on_stall()``
+    (loop thread) when a frame is still unanswered ``stall_after_s`` (wall time) after it was sent,
+    and when ``connect_timeout_s`` have passed since the start without a connection (the start's
+    grace is over: :attr:`BridgeStatus.first_connecting` turns false)."""
 
     def __init__(
         self,
@@ -87,9 +95,12 @@ class ServiceBridge:
         on_skipped: Callable[[Job], None],
         on_lost: Callable[[list[Job], str], None],
         on_state: Callable[[ConnectionState, str], None],
+        on_stall: Callable[[], None] | None = None,
+        stall_after_s: float = 1.0,
     ) -> None:
         self.config = config
         self._on_result, self._on_skipped, self._on_lost, self._on_state = on_result, on_skipped, on_lost, on_state
+        self._on_stall, self.stall_after_s = on_stall, stall_after_s
         self._lock = threading.Lock()
         self._state = ConnectionState.STARTING
         self._last_error = ""
@@ -103,6 +114,7 @@ class ServiceBridge:
         self._wake: asyncio.Event | None = None
         self._task: asyncio.Task[None] | None = None
         self._ready = threading.Event()
+        self._started = time.perf_counter()
         # One thread publishes the answers in order; the loop stays free for the stream.
         self._publisher = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cfnet-ros2-publish")
         self._thread = threading.Thread(target=self._run_thread, name="cfnet-ros2-service", daemon=True)
@@ -110,6 +122,7 @@ class ServiceBridge:
     # ------------------------------------------------------------------ executor side
 
     def start(self) -> None:
+        self._started = time.perf_counter()
         self._thread.start()
         self._ready.wait()
 
@@ -124,8 +137,23 @@ class ServiceBridge:
         except RuntimeError:  # the loop closed meanwhile (shutting down)
             self._on_skipped(job)
 
+    def update(self, config: ServiceConfig) -> None:
+        """Take a new configuration of the same connection (target and TLS unchanged): the
+        per-frame timeout, ``max_in_flight`` and the back-off apply from the next frame."""
+        if config.connection() != self.config.connection():
+            raise ValueError("a new target or TLS setting needs a new bridge (a new connection)")
+        self.config = config
+        loop, wake = self._loop, self._wake
+        if loop is not None and wake is not None and not loop.is_closed():
+            with contextlib.suppress(RuntimeError):  # the loop closed meanwhile
+                loop.call_soon_threadsafe(wake.set)  # a larger max_in_flight frees a slot
+
     def status(self) -> BridgeStatus:
         with self._lock:
+            oldest = self._in_flight[0].sent if self._in_flight else None
+            starting = self._connections == 0 and self._state in (
+                ConnectionState.STARTING, ConnectionState.CONNECTING, ConnectionState.RECONNECTING,
+            ) and time.perf_counter() - self._started < self.config.connect_timeout_s  # fmt: skip
             return BridgeStatus(
                 state=self._state,
                 last_error=self._last_error,
@@ -136,6 +164,8 @@ class ServiceBridge:
                 pending=0 if self._mailbox is None else 1,
                 connections=self._connections,
                 loop_cpu_s=self._loop_cpu_s,
+                waiting_s=0.0 if oldest is None else time.perf_counter() - oldest,
+                first_connecting=starting,
             )
 
     def stop(self, timeout: float = 10.0) -> None:
@@ -158,6 +188,8 @@ class ServiceBridge:
         self._wake = asyncio.Event()
         self._task = asyncio.current_task()
         self._ready.set()
+        grace = self.config.connect_timeout_s - (time.perf_counter() - self._started)
+        self._loop.call_later(max(grace, 0.0), self._start_over)
         backoff = self.config.reconnect_initial_s
         try:
             while True:
@@ -176,6 +208,20 @@ class ServiceBridge:
             if self._mailbox is not None:
                 self._on_skipped(self._mailbox)
                 self._mailbox = None
+
+    def _check_stall(self, job: Job) -> None:
+        """``on_stall`` when ``job`` is still unanswered ``stall_after_s`` after it was sent."""
+        with self._lock:  # by identity: a Job's == would compare its frames' pixels
+            waiting = any(j is job for j in self._in_flight)
+        if waiting and self._on_stall is not None:
+            self._on_stall()
+
+    def _start_over(self) -> None:
+        """``on_stall`` when the start's grace ends without a connection (no longer "connecting")."""
+        with self._lock:
+            never = self._connections == 0
+        if never and self._on_stall is not None:
+            self._on_stall()
 
     def _put(self, job: Job) -> None:
         assert self._wake is not None
@@ -196,7 +242,7 @@ class ServiceBridge:
 
         grpc.aio may keep reading a failed call's request iterator for a while: a generator
         whose session ended must not take the next session's pairs, so it checks its session."""
-        assert self._wake is not None
+        assert self._wake is not None and self._loop is not None
         while True:
             while self._mailbox is None or len(self._in_flight) >= self.config.max_in_flight:
                 if session != self._session_id:
@@ -209,6 +255,8 @@ class ServiceBridge:
             job.sent = time.perf_counter()
             with self._lock:
                 self._in_flight.append(job)
+            if self._on_stall is not None:  # a timer of this loop: no periodic wake-up anywhere
+                self._loop.call_later(self.stall_after_s, self._check_stall, job)
             yield job.frame
 
     async def _session(self) -> bool:
