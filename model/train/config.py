@@ -19,7 +19,7 @@ from model.config import Activation, CFNetConfig
 from model.data.augment import AugmentConfig
 from model.data.photo_sources import training_sources
 
-__all__ = ["Precision", "StepSchedule", "TrainConfig", "load_config"]
+__all__ = ["Precision", "StepSchedule", "TrainConfig", "load_config", "read_recipe"]
 
 Precision = Literal["fp32", "bf16", "fp16"]
 
@@ -30,7 +30,8 @@ class TrainConfig:
 
     Attributes:
         name: run name; checkpoints and logs go to ``out_dir`` (default ``runs/<name>``).
-        train: dataset spec for :func:`model.data.build_dataset`.
+        train: dataset spec for :func:`model.data.build_dataset`; None when the caller hands the
+            trainer its pairs itself (``Trainer(cfg, train_set=...)``: :mod:`model.adapt`'s recordings).
         val: dataset spec of the held-out pairs validated every ``val_every`` steps (None: no validation).
         augment: :class:`~model.data.augment.AugmentConfig` fields; None disables augmentation.
         max_disparity: the network's search range, px (multiple of 32).
@@ -63,7 +64,7 @@ class TrainConfig:
     """
 
     name: str = "run"
-    train: dict[str, Any] = field(default_factory=lambda: {"type": "synthetic", "length": 100000})
+    train: dict[str, Any] | None = field(default_factory=lambda: {"type": "synthetic", "length": 100000})
     val: dict[str, Any] | None = None
     augment: dict[str, Any] | None = field(default_factory=dict)
     max_disparity: int = 192
@@ -107,7 +108,8 @@ class TrainConfig:
         if self.schedule_unit not in ("epoch", "step"):
             raise ValueError(f"schedule_unit must be 'epoch' or 'step', got {self.schedule_unit!r}")
         StepSchedule.parse(self.lr, self.lr_schedule)  # validates the string
-        _refuse_held_out(self.train)
+        if self.train is not None:
+            _refuse_held_out(self.train)
         if not (self.invariance_weight >= 0 and math.isfinite(self.invariance_weight)):
             raise ValueError(f"invariance_weight must be finite and >= 0, got {self.invariance_weight}")
         if not self.invariance_eps > 0:
@@ -150,8 +152,9 @@ def _set_dotted(cfg: dict[str, Any], key: str, value: Any) -> None:
     node[parts[-1]] = value
 
 
-def load_config(path: str | Path | None, overrides: Sequence[str] = ()) -> TrainConfig:
-    """Read a YAML recipe and apply ``key=value`` overrides (values parsed as YAML)."""
+def read_recipe(path: str | Path | None, overrides: Sequence[str] = ()) -> dict[str, Any]:
+    """A YAML recipe as a mapping, with ``key=value`` overrides applied (dotted keys reach nested
+    mappings, values are parsed as YAML). The reading rule of every recipe (training, adaptation)."""
     raw: dict[str, Any] = {}
     if path is not None:
         loaded = yaml.safe_load(Path(path).read_text())
@@ -163,6 +166,12 @@ def load_config(path: str | Path | None, overrides: Sequence[str] = ()) -> Train
             raise ValueError(f"override {item!r} is not key=value")
         key, value = item.split("=", 1)
         _set_dotted(raw, key.strip(), yaml.safe_load(value))
+    return raw
+
+
+def load_config(path: str | Path | None, overrides: Sequence[str] = ()) -> TrainConfig:
+    """Read a YAML recipe and apply ``key=value`` overrides (values parsed as YAML)."""
+    raw = read_recipe(path, overrides)
     known = {f.name for f in fields(TrainConfig)}
     unknown = sorted(set(raw) - known)
     if unknown:

@@ -45,12 +45,12 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader
+from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 
 from model.checkpoint import load_checkpoint, load_into, save_checkpoint
 from model.config import Activation, CFNetConfig
-from model.data.datasets import build_dataset
+from model.data.datasets import StereoDataset, build_dataset
 from model.data.stream import TrainStream, collate_samples
 from model.losses import REFERENCE_WEIGHTS, cfnet_loss_terms, subpixel_loss
 from model.precision import cpu_bf16_native, cpu_isa_summary
@@ -126,9 +126,14 @@ def _data_worker_init(worker_id: int) -> None:
 
 
 class Trainer:
-    """Owns the network, optimizer, data stream and checkpoints of one run."""
+    """Owns the network, optimizer, data stream and checkpoints of one run.
 
-    def __init__(self, cfg: TrainConfig, resume: str | None = None) -> None:
+    ``train_set`` hands the trainer its training pairs when they are no dataset spec (then
+    ``cfg.train`` is None): :class:`model.adapt.Adapter` trains on a fleet's recordings this way,
+    with its own :meth:`train_step` and the loop, checkpoints and resume of this class.
+    """
+
+    def __init__(self, cfg: TrainConfig, resume: str | None = None, train_set: StereoDataset | None = None) -> None:
         self.cfg = cfg
         self.device = torch.device(cfg.device)
         torch.set_num_threads(cfg.num_threads)
@@ -137,7 +142,12 @@ class Trainer:
         self.run_dir = cfg.run_dir
         self.run_dir.mkdir(parents=True, exist_ok=True)
 
-        self.train_set = build_dataset(cfg.train)
+        if (train_set is None) == (cfg.train is None):
+            raise ValueError("give the training pairs either as cfg.train (a dataset spec) or as train_set")
+        if train_set is None:
+            assert cfg.train is not None  # checked just above
+            train_set = build_dataset(cfg.train)
+        self.train_set = train_set
         self.val_set = build_dataset(cfg.val) if cfg.val else None
         self.monitor_set = build_dataset(cfg.monitor) if cfg.monitor else None
         self.autocast_dtype = _autocast_dtype(self.device, cfg.precision)
@@ -227,9 +237,13 @@ class Trainer:
 
     # -- data
 
+    def _stream(self) -> Dataset[dict[str, torch.Tensor]]:
+        """Position k of the run → a collatable sample (a pure function of the seed and k)."""
+        return TrainStream(self.train_set, self.cfg.augment_config(), seed=self.cfg.seed, shuffle=True)
+
     def _loader(self) -> Iterator[dict[str, torch.Tensor]]:
         cfg = self.cfg
-        stream = TrainStream(self.train_set, cfg.augment_config(), seed=cfg.seed, shuffle=True)
+        stream = self._stream()
         bs = cfg.batch_size
         positions = range(self.step * bs, self.total_steps * bs)
         loader = DataLoader(
@@ -338,6 +352,15 @@ class Trainer:
         for _, p in found[: max(0, len(found) - self.cfg.keep_checkpoints)]:
             p.unlink()
 
+    def _log_extras(self) -> dict[str, Any]:
+        """Entries of the periodic metrics record beside the loss and its terms (the last step's)."""
+        extras: dict[str, Any] = {}
+        if self.last_subpixel:  # beside the nine terms, unweighted, nats
+            extras["subpixel"] = self.last_subpixel
+        if self.last_invariance is not None:  # unweighted mean squared feature change
+            extras["invariance"] = self.last_invariance
+        return extras
+
     def _log(self, record: dict[str, Any]) -> None:
         with open(self.metrics_path, "a") as f:
             f.write(json.dumps(record) + "\n")
@@ -404,11 +427,8 @@ class Trainer:
                         "steps_per_s": rate,
                         "activation": self.activation,
                         "elapsed_s": round(self.elapsed_s, 1),
+                        **self._log_extras(),
                     }
-                    if self.last_subpixel:  # beside the nine terms, unweighted, nats
-                        record["subpixel"] = self.last_subpixel
-                    if self.last_invariance is not None:  # unweighted mean squared feature change
-                        record["invariance"] = self.last_invariance
                     self._log(record)
                     logger.info(
                         "step %d/%d loss %.4f (mean of %d) lr %.2e %.3f steps/s %s",

@@ -223,3 +223,21 @@ def test_resume_of_a_checkpoint_without_the_subpixel_keys_is_exact(tmp_path: Pat
         again = Trainer(load_config(recipe), resume="auto")
         assert again.step == 2
         assert again.train_step(next(again._loader()))[0] == step3
+
+
+def test_pairs_handed_over_instead_of_a_spec(tmp_path: Path) -> None:
+    """``train_set`` (model.adapt's recordings) replaces ``cfg.train``: exactly one of them is given,
+    and the stream reads the handed-over pairs."""
+    from model.data.datasets import SyntheticDataset
+    from model.data.synthetic import SyntheticConfig
+
+    pairs = SyntheticDataset(SyntheticConfig(height=64, width=128, max_disparity=48), length=3, seed=11)
+    with pytest.raises(ValueError, match="either as cfg"):
+        Trainer(tiny_config(tmp_path, train=None))
+    with pytest.raises(ValueError, match="either as cfg"):
+        Trainer(tiny_config(tmp_path), train_set=pairs)
+    tr = Trainer(tiny_config(tmp_path, train=None), train_set=pairs)
+    assert tr.train_set is pairs and tr.samples_per_epoch == 3
+    batch = next(tr._loader())
+    # no augmentation: position 0 is one of the three scenes, unchanged
+    assert any(np.array_equal(batch["left"][0].numpy(), pairs[i].left) for i in range(3))
