@@ -70,11 +70,15 @@ class TrainOutput:
             the same tensors in the same order.
         s3: the 1/4 stage's final head over its 16 planes (the distribution behind ``disparities[5]``).
         s2: the 1/2 stage's final head over its 12 planes (behind ``disparities[8]``, the final output).
+        uncertainty: B×H×W px, the final output's uncertainty exactly as :meth:`CFNet.infer` gives
+            it (the std of ``s2``'s distribution, full resolution), for losses that weigh pixels
+            by the network's own confidence (:mod:`model.adapt`).
     """
 
     disparities: list[torch.Tensor]
     s3: StageDistribution
     s2: StageDistribution
+    uncertainty: torch.Tensor
 
 
 @dataclass
@@ -335,6 +339,7 @@ class CFNet(nn.Module):
             disparities=outs,
             s3=StageDistribution(logits=st3.logits, planes=st3.samples, scale=4),
             s2=StageDistribution(logits=st2.logits, planes=st2.samples, scale=2),
+            uncertainty=_to_full(st2.std, 2, (left.shape[2], left.shape[3])),
         )
 
     def _train(self, left: torch.Tensor, right: torch.Tensor) -> tuple[list[torch.Tensor], _Cascade, _Cascade]:

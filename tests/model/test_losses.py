@@ -221,6 +221,15 @@ def test_subpixel_loss_reaches_the_networks_parameters() -> None:
     from model.cfnet import _to_full
 
     assert torch.equal(_to_full(d2, 2, (64, 128)), out.disparities[8])
+    # ... and the uncertainty is that distribution's std, at full resolution, as infer gives it
+    std = ((out.s2.prob * (out.s2.planes - d2.detach()) ** 2).sum(1, keepdim=True)).sqrt()
+    assert torch.allclose(_to_full(std, 2, (64, 128)), out.uncertainty, atol=1e-4)
+    with torch.no_grad():
+        net.eval()
+        assert torch.allclose(
+            net.forward_train_with_distributions(left, right).uncertainty, net.infer(left, right).uncertainty, atol=1e-5
+        )
+        net.train()
     # GT on the planes' span, so pixels are used whatever the random network chose
     gt = 2 * (out.s2.planes[:, 3:4] + 0.37)
     gt = torch.nn.functional.interpolate(gt, [64, 128], mode="bilinear", align_corners=True).squeeze(1).detach()
