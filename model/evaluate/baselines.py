@@ -42,11 +42,15 @@ class SGBMMatcher:
         max_disparity: search range, px; rounded up to a multiple of 16 for ``numDisparities``.
         block_size: matching window (odd). P1 = 8·3·b² and P2 = 32·3·b² follow OpenCV's sample.
         fill: fill invalid output pixels by background interpolation (benchmarks score dense maps).
+        uniqueness_ratio: OpenCV's own confidence test, in %: a pixel is kept only when its best
+            cost beats every other disparity's by this margin (10: OpenCV's sample; higher keeps
+            fewer, surer pixels, as :mod:`model.adapt.proxy` wants).
     """
 
     max_disparity: int = 128
     block_size: int = 5
     fill: bool = True
+    uniqueness_ratio: int = 10
 
     def __call__(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """left, right: uint8 (H, W, 3) RGB -> (float32 (H, W) disparity px, None)."""
@@ -60,7 +64,7 @@ class SGBMMatcher:
             P2=32 * 3 * b * b,
             disp12MaxDiff=1,
             preFilterCap=63,
-            uniquenessRatio=10,
+            uniquenessRatio=self.uniqueness_ratio,
             speckleWindowSize=100,
             speckleRange=2,
             mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY,
