@@ -7,7 +7,9 @@ state_dict, and ``_orig_mod.`` prefixes from ``torch.compile``, always through
 
 :func:`export_weights` turns a training checkpoint into the file that ships (``python -m
 model.train export``): it lives here, beside the format it writes, so that code which only needs
-the shipped weights' helpers does not import the trainer.
+the shipped weights' helpers does not import the trainer. :func:`write_weights` is that format's
+one writer (export and ``python -m model.adapt`` use it), :class:`WeightsMeta` its ``cfnet`` entry
+and :class:`WeightsLineage` the entry's record of how adapted weights were made.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ import hashlib
 import logging
 import os
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 import torch
@@ -192,13 +194,91 @@ def export_weights(
     maxdisp = int(state.get("max_disparity", 256))
     net = CFNet(CFNetConfig(max_disparity=maxdisp, activation=activation))
     load_into(net, ck.state_dict)
-    meta = {
-        "activation": activation,
-        "trained_max_disparity": maxdisp,
-        "step": int(state.get("step", 0)),
-        "recipe": state.get("config", {}).get("name", "unknown"),
-        "source_weights_id": ck.weights_id,
-    }
-    wid = save_checkpoint(out, net, optimizer=None, epoch=ck.epoch or 0, extra={"cfnet": meta}, dtype=dtype)
+    meta = WeightsMeta(
+        activation=activation,
+        trained_max_disparity=maxdisp,
+        step=int(state.get("step", 0)),
+        recipe=state.get("config", {}).get("name", "unknown"),
+        source_weights_id=ck.weights_id,
+    )
+    wid = write_weights(out, net, meta, epoch=ck.epoch or 0, dtype=dtype)
     logger.info("exported %s -> %s (%s, weights id %s)", ckpt, out, dtype, wid)
     return wid
+
+
+@dataclass(frozen=True)
+class WeightsLineage:
+    """How adapted weights were made (:mod:`model.adapt`): the ``lineage`` of their ``cfnet`` entry.
+
+    Attributes:
+        parent_weights_id: the weights id of the weights adaptation started from.
+        recordings_sha256: hex sha256 of the recordings' content (files' bytes, in order).
+        recordings: what the recordings were (kind, where, how many pairs), as their source says.
+        pairs: pairs adapted on; heldout_pairs: the held-out tail, scored before and after.
+        steps: optimisation steps run.
+        losses: each loss that was on → {"weight", "first", "last"}: its weight and its unweighted
+            mean over the first and the last logged window of steps.
+        settings: the adaptation's whole configuration (``AdaptConfig``, as YAML keys).
+        heldout_before, heldout_after: the label-free held-out scores of the parent and of these
+            weights (``model.adapt.scoring.HeldoutScore``: photometric, lr_inconsistent, ...).
+    """
+
+    parent_weights_id: str
+    recordings_sha256: str
+    recordings: str
+    pairs: int
+    heldout_pairs: int
+    steps: int
+    losses: dict[str, dict[str, float]]
+    settings: dict[str, Any]
+    heldout_before: dict[str, float]
+    heldout_after: dict[str, float]
+
+    @classmethod
+    def from_meta(cls, meta: Mapping[str, Any]) -> WeightsLineage | None:
+        """The lineage of a weights file's ``cfnet`` entry; None for weights that were not adapted."""
+        raw = meta.get("lineage")
+        if not isinstance(raw, Mapping):
+            return None
+        try:
+            return cls(**{f.name: raw[f.name] for f in fields(cls)})
+        except KeyError as e:
+            raise CheckpointError(f"the weights' lineage lacks {e.args[0]!r}") from e
+
+
+@dataclass(frozen=True)
+class WeightsMeta:
+    """The ``cfnet`` entry of a weights file: what the predictor builds the network from.
+
+    Attributes:
+        activation, trained_max_disparity: the network the weights are for.
+        step: the training (or adaptation) step they come from; recipe: its run's name.
+        source_weights_id: the weights id of the checkpoint they were written from (export) or of
+            the parent weights (adaptation).
+        lineage: for adapted weights, how they were made; None otherwise.
+    """
+
+    activation: Activation
+    trained_max_disparity: int
+    step: int
+    recipe: str
+    source_weights_id: str
+    lineage: WeightsLineage | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        if self.lineage is None:
+            del d["lineage"]  # exported weights' entry stays what it always was
+        return d
+
+
+def write_weights(
+    out: str | os.PathLike[str], net: nn.Module, meta: WeightsMeta, epoch: int = 0, dtype: torch.dtype = torch.float16
+) -> str:
+    """Write ``net``'s weights as a shippable file: ``{'epoch', 'model', 'optimizer': None, 'cfnet'}``.
+
+    ``module.`` keys, floating-point tensors cast to ``dtype`` (fp16: ~46 MB), ``cfnet`` from
+    ``meta``; written atomically (temp file + rename), so a crash leaves no partial file. Returns
+    the file's weights id.
+    """
+    return save_checkpoint(out, net, optimizer=None, epoch=epoch, extra={"cfnet": meta.as_dict()}, dtype=dtype)

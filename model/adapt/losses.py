@@ -7,8 +7,8 @@
   hidden behind a nearer surface (:func:`occlusion_mask`);
 * :func:`smoothness_loss`: the edge-aware first-order smoothness of Monodepth2 on the
   mean-normalised disparity, so that it cannot be lowered by shrinking the disparities;
-* :func:`anchor_loss`: the mean squared distance of the weights from the starting weights (L2-SP),
-  the pull that keeps the network from forgetting what it knew;
+* :func:`anchor_loss`: the squared distance of the weights from the starting weights (L2-SP), the
+  pull that keeps the network from forgetting what it knew;
 * :func:`uncertainty_gate`: the pixels whose own uncertainty is low enough to teach.
 
 The sparse proxy labels (:mod:`model.adapt.proxy`) and the replayed synthetic batches are scored
@@ -190,24 +190,25 @@ def smoothness_loss(
 def anchor_loss(
     named_parameters: Iterable[tuple[str, torch.Tensor]], start: Mapping[str, torch.Tensor]
 ) -> torch.Tensor:
-    """Mean squared distance of the parameters from the starting weights (L2-SP), over every element.
+    """Squared distance of the parameters from the starting weights, summed over every element (L2-SP).
+
+    A sum, as Li et al. (ICML 2018) write it, so that each parameter's pull (2·weight·δ) does not
+    depend on the size of the network.
 
     Args:
         named_parameters: the network's ``named_parameters()`` (those that train).
         start: name → the starting value (same shape, no gradient).
 
     Returns:
-        scalar: Σ‖θ − θ₀‖² / (number of elements); every parameter moved by δ gives δ².
+        scalar: Σ‖θ − θ₀‖²; n elements each moved by δ give n·δ².
     """
     total: torch.Tensor | None = None
-    count = 0
     for name, p in named_parameters:
         sq = ((p - start[name].to(p.dtype)) ** 2).sum()
         total = sq if total is None else total + sq
-        count += p.numel()
     if total is None:
         raise ValueError("anchor_loss: no parameters")
-    return total / count
+    return total
 
 
 @torch.no_grad()

@@ -19,7 +19,7 @@ from model.config import Activation, CFNetConfig
 from model.data.augment import AugmentConfig
 from model.data.photo_sources import training_sources
 
-__all__ = ["Precision", "StepSchedule", "TrainConfig", "load_config", "read_recipe"]
+__all__ = ["Precision", "StepSchedule", "TrainConfig", "load_config", "read_recipe", "refuse_held_out"]
 
 Precision = Literal["fp32", "bf16", "fp16"]
 
@@ -109,7 +109,7 @@ class TrainConfig:
             raise ValueError(f"schedule_unit must be 'epoch' or 'step', got {self.schedule_unit!r}")
         StepSchedule.parse(self.lr, self.lr_schedule)  # validates the string
         if self.train is not None:
-            _refuse_held_out(self.train)
+            refuse_held_out(self.train)
         if not (self.invariance_weight >= 0 and math.isfinite(self.invariance_weight)):
             raise ValueError(f"invariance_weight must be finite and >= 0, got {self.invariance_weight}")
         if not self.invariance_eps > 0:
@@ -133,11 +133,11 @@ class TrainConfig:
         return AugmentConfig(**kw)
 
 
-def _refuse_held_out(spec: dict[str, Any]) -> None:
+def refuse_held_out(spec: dict[str, Any]) -> None:
     """A training spec (and every part of a concat) may not texture scenes with a held-out source."""
     if spec.get("type") == "concat":
         for part in spec.get("parts", []):
-            _refuse_held_out(part)
+            refuse_held_out(part)
     elif spec.get("photo_sources") is not None:
         training_sources(spec["photo_sources"])
 

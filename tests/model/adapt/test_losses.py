@@ -171,7 +171,7 @@ def test_smoothness_of_a_ramp_and_of_a_step_at_an_edge() -> None:
     assert float(smoothness_loss(step, flat, keep)) == pytest.approx(0.0, abs=1e-7)
 
 
-def test_anchor_is_the_mean_squared_move() -> None:
+def test_anchor_is_the_summed_squared_move() -> None:
     net = torch.nn.Linear(3, 2)
     start = {n: p.detach().clone() for n, p in net.named_parameters()}
     assert float(anchor_loss(net.named_parameters(), start).detach()) == 0.0
@@ -179,10 +179,10 @@ def test_anchor_is_the_mean_squared_move() -> None:
         for p in net.parameters():
             p.add_(0.1)
     loss = anchor_loss(net.named_parameters(), start)
-    assert float(loss.detach()) == pytest.approx(0.01, rel=1e-5)
+    assert float(loss.detach()) == pytest.approx(8 * 0.01, rel=1e-5)  # 6 weights + 2 biases
     loss.backward()
     assert net.weight.grad is not None
-    assert torch.allclose(net.weight.grad, torch.full((2, 3), 2 * 0.1 / 8), atol=1e-6)  # 8 elements
+    assert torch.allclose(net.weight.grad, torch.full((2, 3), 2 * 0.1), atol=1e-6)
     with pytest.raises(ValueError, match="no parameters"):
         anchor_loss([], start)
 
