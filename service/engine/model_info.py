@@ -15,6 +15,7 @@ from pydantic import BaseModel, Field
 from cfnet_geometry import MIN_SIDE, PAD_MULTIPLE
 from service.settings import Settings
 from service.workers.handle import WorkerHandle
+from service.workers.messages import WeightsLineage
 
 RANDOM_WEIGHTS_WARNING = "RANDOM WEIGHTS: this service runs CFNet without a checkpoint; outputs are meaningless"
 
@@ -77,7 +78,11 @@ class ModelInfo(BaseModel):
     warning: str | None = Field(
         None, description="set when the service runs on random weights", exclude_if=lambda v: v is None
     )
-
+    lineage: WeightsLineage | None = Field(
+        None,
+        description="for adapted weights (python -m model.adapt): the parent weights id, the recordings' sha256, "
+        "the pairs, steps and losses, the held-out scores before and after, the recipe; null for any other weights",
+    )
 
 
 def worker_info(worker: WorkerHandle) -> WorkerInfo:
@@ -135,4 +140,5 @@ def build_model_info(settings: Settings, workers: Sequence[WorkerHandle], *, rea
             max_timeout_s=s.max_timeout_s,
         ),
         warning=RANDOM_WEIGHTS_WARNING if random_weights else None,
+        lineage=loaded.lineage if loaded is not None else None,
     )

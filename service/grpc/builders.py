@@ -2,12 +2,13 @@
 
 Error and skipped frame results, a frame's OK result from the engine's :class:`EngineResult` and
 its :class:`ResultMetadata` (the same metadata the HTTP API sends), and ``GetModelInfoResponse``
-from the :class:`ModelInfo` document of ``GET /v1/model``. Building an OK result copies the maps:
-run it in the front-end's thread pool.
+from the :class:`ModelInfo` document of ``GET /v1/model`` (adapted weights' lineage included).
+Building an OK result copies the maps: run it in the front-end's thread pool.
 """
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from typing import Any
@@ -19,6 +20,7 @@ from service.errors import OverloadedError, ServiceError
 from service.settings import Settings
 from service.wire.messages import map_message, mask_message
 from service.wire.stubs import pb
+from service.workers.messages import HeldoutScore, WeightsLineage
 
 #: gRPC status names by their numeric code.
 CODE_NAMES: dict[int, str] = {status.value[0]: status.name for status in grpc.StatusCode}
@@ -131,4 +133,31 @@ def model_info_message(info: ModelInfo, settings: Settings) -> Any:
             stream_window=settings.grpc_stream_window,
         ),
         warning=info.warning or "",
+        lineage=None if info.lineage is None else lineage_message(info.lineage),
+    )
+
+
+def lineage_message(lineage: WeightsLineage) -> Any:
+    """``pb.WeightsLineage`` of adapted weights' lineage (the recipe as JSON text)."""
+
+    def score(s: HeldoutScore) -> Any:
+        return pb.HeldoutScore(
+            photometric=s.photometric,
+            lr_inconsistent=s.lr_inconsistent,
+            sgbm_disagree=s.sgbm_disagree,
+            sgbm_pixels=s.sgbm_pixels,
+            pairs=s.pairs,
+        )
+
+    return pb.WeightsLineage(
+        parent_weights_id=lineage.parent_weights_id,
+        recordings_sha256=lineage.recordings_sha256,
+        recordings=lineage.recordings,
+        pairs=lineage.pairs,
+        heldout_pairs=lineage.heldout_pairs,
+        steps=lineage.steps,
+        losses=[pb.AdaptationLoss(name=x.name, weight=x.weight, first=x.first, last=x.last) for x in lineage.losses],
+        heldout_before=score(lineage.heldout_before),
+        heldout_after=score(lineage.heldout_after),
+        settings_json=json.dumps(lineage.settings, sort_keys=True),
     )

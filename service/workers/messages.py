@@ -9,7 +9,7 @@ Images and maps never travel here: they are in shared memory (:mod:`service.work
 
 A CUDA worker reports its GPU (:class:`GpuDevice`, so the front-end finds it in NVML) when loaded
 and its allocator's bytes (:class:`GpuMemory`) when ready and with every batch; a CPU worker
-reports neither.
+reports neither. A worker on adapted weights reports their :class:`WeightsLineage` when loaded.
 """
 
 from __future__ import annotations
@@ -69,6 +69,87 @@ class GpuMemory:
 
 
 @dataclass(frozen=True)
+class HeldoutScore:
+    """Adapted weights' label-free score on the held-out recordings (lower is better).
+
+    photometric: mean SSIM + L1 reconstruction error of the left view from the right; lr_inconsistent:
+    % of pixels whose left- and right-view disparities disagree by more than 1 px; sgbm_disagree: % of
+    StereoSGBM's confident pixels missed by more than 2 px, of ``sgbm_pixels``; ``pairs`` scored.
+    """
+
+    photometric: float
+    lr_inconsistent: float
+    sgbm_disagree: float
+    sgbm_pixels: int
+    pairs: int
+
+    @classmethod
+    def from_report(cls, report: Mapping[str, Any]) -> HeldoutScore:
+        return cls(
+            photometric=float(report["photometric"]),
+            lr_inconsistent=float(report["lr_inconsistent"]),
+            sgbm_disagree=float(report["sgbm_disagree"]),
+            sgbm_pixels=int(report["sgbm_pixels"]),
+            pairs=int(report["pairs"]),
+        )
+
+
+@dataclass(frozen=True)
+class AdaptationLoss:
+    """One loss an adaptation ran with: its weight and its unweighted mean over the first and the
+    last logged window of steps."""
+
+    name: str
+    weight: float
+    first: float
+    last: float
+
+
+@dataclass(frozen=True)
+class WeightsLineage:
+    """How adapted weights were made (``python -m model.adapt``), as their file records it.
+
+    The weights file's ``cfnet.lineage`` entry, read by the worker from its predictor's checkpoint
+    metadata (``model.checkpoint.WeightsLineage`` writes it): the parent weights, the recordings'
+    sha256 and what they were, the pairs adapted on and held out, the steps, the losses, the
+    held-out scores of the parent and of these weights, and the whole recipe (``settings``, the
+    keys of ``configs/adapt/*.yaml``).
+    """
+
+    parent_weights_id: str
+    recordings_sha256: str
+    recordings: str
+    pairs: int
+    heldout_pairs: int
+    steps: int
+    losses: tuple[AdaptationLoss, ...]
+    heldout_before: HeldoutScore
+    heldout_after: HeldoutScore
+    settings: dict[str, Any]
+
+    @classmethod
+    def from_report(cls, report: Mapping[str, Any] | None) -> WeightsLineage | None:
+        """The ``lineage`` mapping of a weights file's metadata; None when there is none."""
+        if not report:
+            return None
+        return cls(
+            parent_weights_id=str(report["parent_weights_id"]),
+            recordings_sha256=str(report["recordings_sha256"]),
+            recordings=str(report["recordings"]),
+            pairs=int(report["pairs"]),
+            heldout_pairs=int(report["heldout_pairs"]),
+            steps=int(report["steps"]),
+            losses=tuple(
+                AdaptationLoss(str(name), float(v["weight"]), float(v["first"]), float(v["last"]))
+                for name, v in report["losses"].items()
+            ),
+            heldout_before=HeldoutScore.from_report(report["heldout_before"]),
+            heldout_after=HeldoutScore.from_report(report["heldout_after"]),
+            settings=dict(report["settings"]),
+        )
+
+
+@dataclass(frozen=True)
 class LoadedModel:
     """What a worker reports once it has built its predictor: the model it runs, and where."""
 
@@ -85,6 +166,8 @@ class LoadedModel:
     threads: int
     load_s: float
     gpu: GpuDevice | None = None
+    #: for adapted weights, how they were made; None for any other weights
+    lineage: WeightsLineage | None = None
 
 
 # ----------------------------------------------------------------------------- worker -> front-end

@@ -46,6 +46,7 @@ from service.workers.messages import (
     Ready,
     RunBatch,
     Stop,
+    WeightsLineage,
 )
 from service.workers.shm import BatchLayout, SlotAttacher, image_view, map_view
 from service.workers.spec import DEFAULT_PREDICTOR, EXIT_FATAL, WorkerSpec, thread_environment
@@ -115,6 +116,12 @@ def warmup_pair(shape: tuple[int, int], seed: int = 1234) -> tuple[np.ndarray, n
     rng = np.random.default_rng(seed)
     left = rng.integers(0, 256, size=(*shape, 3), dtype=np.uint8)
     return left, np.roll(left, -4, axis=1)
+
+
+def _lineage(predictor: BatchPredictor) -> WeightsLineage | None:
+    """Adapted weights' lineage from the checkpoint metadata (model.predictor.Predictor.checkpoint_meta)."""
+    meta = getattr(predictor, "checkpoint_meta", None)
+    return WeightsLineage.from_report(meta.get("lineage")) if isinstance(meta, dict) else None
 
 
 def _device_info(predictor: BatchPredictor) -> GpuDevice | None:
@@ -288,6 +295,7 @@ def worker_main(spec: WorkerSpec, conn: Connection) -> None:
                 threads=spec.num_threads,
                 load_s=load_s,
                 gpu=_device_info(predictor),
+                lineage=_lineage(predictor),
             )
         )
     )

@@ -251,8 +251,58 @@ class LimitsInfo(_message.Message):
     stream_window: int
     def __init__(self, min_side_px: _Optional[int] = ..., max_image_pixels: _Optional[int] = ..., max_upload_bytes: _Optional[int] = ..., default_timeout_s: _Optional[float] = ..., max_timeout_s: _Optional[float] = ..., max_message_bytes: _Optional[int] = ..., stream_window: _Optional[int] = ...) -> None: ...
 
+class HeldoutScore(_message.Message):
+    __slots__ = ("photometric", "lr_inconsistent", "sgbm_disagree", "sgbm_pixels", "pairs")
+    PHOTOMETRIC_FIELD_NUMBER: _ClassVar[int]
+    LR_INCONSISTENT_FIELD_NUMBER: _ClassVar[int]
+    SGBM_DISAGREE_FIELD_NUMBER: _ClassVar[int]
+    SGBM_PIXELS_FIELD_NUMBER: _ClassVar[int]
+    PAIRS_FIELD_NUMBER: _ClassVar[int]
+    photometric: float
+    lr_inconsistent: float
+    sgbm_disagree: float
+    sgbm_pixels: int
+    pairs: int
+    def __init__(self, photometric: _Optional[float] = ..., lr_inconsistent: _Optional[float] = ..., sgbm_disagree: _Optional[float] = ..., sgbm_pixels: _Optional[int] = ..., pairs: _Optional[int] = ...) -> None: ...
+
+class AdaptationLoss(_message.Message):
+    __slots__ = ("name", "weight", "first", "last")
+    NAME_FIELD_NUMBER: _ClassVar[int]
+    WEIGHT_FIELD_NUMBER: _ClassVar[int]
+    FIRST_FIELD_NUMBER: _ClassVar[int]
+    LAST_FIELD_NUMBER: _ClassVar[int]
+    name: str
+    weight: float
+    first: float
+    last: float
+    def __init__(self, name: _Optional[str] = ..., weight: _Optional[float] = ..., first: _Optional[float] = ..., last: _Optional[float] = ...) -> None: ...
+
+class WeightsLineage(_message.Message):
+    __slots__ = ("parent_weights_id", "recordings_sha256", "recordings", "pairs", "heldout_pairs", "steps", "losses", "heldout_before", "heldout_after", "settings_json")
+    PARENT_WEIGHTS_ID_FIELD_NUMBER: _ClassVar[int]
+    RECORDINGS_SHA256_FIELD_NUMBER: _ClassVar[int]
+    RECORDINGS_FIELD_NUMBER: _ClassVar[int]
+    PAIRS_FIELD_NUMBER: _ClassVar[int]
+    HELDOUT_PAIRS_FIELD_NUMBER: _ClassVar[int]
+    STEPS_FIELD_NUMBER: _ClassVar[int]
+    LOSSES_FIELD_NUMBER: _ClassVar[int]
+    HELDOUT_BEFORE_FIELD_NUMBER: _ClassVar[int]
+    HELDOUT_AFTER_FIELD_NUMBER: _ClassVar[int]
+    SETTINGS_JSON_FIELD_NUMBER: _ClassVar[int]
+    parent_weights_id: str
+    recordings_sha256: str
+    recordings: str
+    pairs: int
+    heldout_pairs: int
+    steps: int
+    losses: _containers.RepeatedCompositeFieldContainer[AdaptationLoss]
+    heldout_before: HeldoutScore
+    heldout_after: HeldoutScore
+    settings_json: str
+    def __init__(self, parent_weights_id: _Optional[str] = ..., recordings_sha256: _Optional[str] = ..., recordings: _Optional[str] = ..., pairs: _Optional[int] = ..., heldout_pairs: _Optional[int] = ..., steps: _Optional[int] = ..., losses: _Optional[_Iterable[_Union[AdaptationLoss, _Mapping]]] = ..., heldout_before: _Optional[_Union[HeldoutScore, _Mapping]] = ..., heldout_after: _Optional[_Union[HeldoutScore, _Mapping]] = ..., settings_json: _Optional[str] = ...) -> None: ...
+
 class GetModelInfoResponse(_message.Message):
-    __slots__ = ("architecture", "max_disparity", "activation", "precision", "weights_id", "random_weights", "checkpoint", "devices", "ready", "draining", "workers", "batching", "limits", "warning", "precision_requested", "precision_note", "backend", "model_file", "cuda_graphs")
+    __slots__ = ("architecture", "max_disparity", "activation", "precision", "weights_id", "random_weights", "checkpoint", "devices", "ready", "draining", "workers", "batching", "limits", "warning", "precision_requested", "precision_note", "backend", "model_file", "cuda_graphs", "lineage")
     ARCHITECTURE_FIELD_NUMBER: _ClassVar[int]
     MAX_DISPARITY_FIELD_NUMBER: _ClassVar[int]
     ACTIVATION_FIELD_NUMBER: _ClassVar[int]
@@ -272,6 +322,7 @@ class GetModelInfoResponse(_message.Message):
     BACKEND_FIELD_NUMBER: _ClassVar[int]
     MODEL_FILE_FIELD_NUMBER: _ClassVar[int]
     CUDA_GRAPHS_FIELD_NUMBER: _ClassVar[int]
+    LINEAGE_FIELD_NUMBER: _ClassVar[int]
     architecture: str
     max_disparity: int
     activation: str
@@ -291,4 +342,5 @@ class GetModelInfoResponse(_message.Message):
     backend: str
     model_file: str
     cuda_graphs: bool
-    def __init__(self, architecture: _Optional[str] = ..., max_disparity: _Optional[int] = ..., activation: _Optional[str] = ..., precision: _Optional[str] = ..., weights_id: _Optional[str] = ..., random_weights: _Optional[bool] = ..., checkpoint: _Optional[str] = ..., devices: _Optional[_Iterable[str]] = ..., ready: _Optional[bool] = ..., draining: _Optional[bool] = ..., workers: _Optional[_Iterable[_Union[WorkerInfo, _Mapping]]] = ..., batching: _Optional[_Union[BatchingInfo, _Mapping]] = ..., limits: _Optional[_Union[LimitsInfo, _Mapping]] = ..., warning: _Optional[str] = ..., precision_requested: _Optional[str] = ..., precision_note: _Optional[str] = ..., backend: _Optional[str] = ..., model_file: _Optional[str] = ..., cuda_graphs: _Optional[bool] = ...) -> None: ...
+    lineage: WeightsLineage
+    def __init__(self, architecture: _Optional[str] = ..., max_disparity: _Optional[int] = ..., activation: _Optional[str] = ..., precision: _Optional[str] = ..., weights_id: _Optional[str] = ..., random_weights: _Optional[bool] = ..., checkpoint: _Optional[str] = ..., devices: _Optional[_Iterable[str]] = ..., ready: _Optional[bool] = ..., draining: _Optional[bool] = ..., workers: _Optional[_Iterable[_Union[WorkerInfo, _Mapping]]] = ..., batching: _Optional[_Union[BatchingInfo, _Mapping]] = ..., limits: _Optional[_Union[LimitsInfo, _Mapping]] = ..., warning: _Optional[str] = ..., precision_requested: _Optional[str] = ..., precision_note: _Optional[str] = ..., backend: _Optional[str] = ..., model_file: _Optional[str] = ..., cuda_graphs: _Optional[bool] = ..., lineage: _Optional[_Union[WeightsLineage, _Mapping]] = ...) -> None: ...
