@@ -1,11 +1,12 @@
-"""Camera images of ``sensor_msgs`` to what the service takes, with the checks a live topic needs.
+"""Camera images of ``sensor_msgs`` as the uint8 pixels the service takes, with the checks a
+topic or a recording needs.
 
-No cv_bridge (it is not on PyPI): numpy on the message's fields, duck-typed, so that these
-functions run without ROS too. ``sensor_msgs/Image`` gives uint8 pixels, (H, W, 3) RGB or (H, W)
-gray, exactly the pixels :func:`service.client.bag.image_array` gives for a bag (a test checks
-it), so that a bag and a live topic send the service the same arrays. ``CompressedImage`` is
-forwarded as its encoded bytes (the service decodes PNG and JPEG); only its header is read here
-for its size, and the left image is decoded only when a point cloud needs its colours.
+No cv_bridge (it is not on PyPI): numpy on the message's fields, duck-typed, so that the same
+function reads rclpy's messages on a live topic and rosbags' from a recording, and both send the
+service the same arrays. ``sensor_msgs/Image`` gives uint8 (H, W, 3) RGB or (H, W) gray;
+16-bit images keep their top 8 bits. ``CompressedImage`` is kept as its encoded bytes (the
+service decodes PNG and JPEG); only its header is read for its size, and the pixels are decoded
+only when asked for (:meth:`CameraImage.array`).
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from typing import Any
 import numpy as np
 from PIL import Image as PILImage
 
-#: encoding -> (channels, bytes per channel) of the ``sensor_msgs/Image`` encodings the node takes.
+#: encoding -> (channels, bytes per channel) of the ``sensor_msgs/Image`` encodings taken.
 ENCODINGS: dict[str, tuple[int, int]] = {
     "rgb8": (3, 1),
     "bgr8": (3, 1),
@@ -33,19 +34,19 @@ ENCODINGS: dict[str, tuple[int, int]] = {
 
 
 class UnusableEncodingError(ValueError):
-    """An image encoding the service cannot take (Bayer, YUV, float, depth, ...): warn, drop."""
+    """An image encoding the service cannot take (Bayer, YUV, float, depth, ...)."""
 
 
 class BadImageError(ValueError):
-    """An image whose fields do not describe its data (wrong ``step``, truncated data): drop, count."""
+    """An image whose fields do not describe its data (wrong ``step``, truncated data, undecodable)."""
 
 
 @dataclass(frozen=True)
-class InputImage:
+class CameraImage:
     """One camera image ready for the service.
 
     ``pixels``: uint8 (H, W, 3) RGB or (H, W) gray, or ``encoded``: the PNG/JPEG bytes of a
-    CompressedImage (then ``pixels`` is None until :meth:`rgb` decodes it).
+    CompressedImage as they came (then ``pixels`` is None and :meth:`array` decodes them).
     """
 
     height: int
@@ -61,13 +62,13 @@ class InputImage:
         assert self.encoded is not None
         return self.encoded
 
-    def colours(self) -> np.ndarray:
-        """uint8 (H, W, 3) RGB or (H, W) gray, as sent or decoded from a compressed image."""
+    def array(self) -> np.ndarray:
+        """uint8 (H, W, 3) RGB or (H, W) gray: the pixels, or the compressed image decoded."""
         return self.pixels if self.pixels is not None else decode(self.encoded or b"")
 
     def rgb(self) -> np.ndarray:
         """uint8 (H, W, 3) RGB (gray replicated), decoding a compressed image."""
-        pixels = self.colours()
+        pixels = self.array()
         if pixels.ndim == 2:
             return np.repeat(pixels[:, :, None], 3, axis=2)
         return pixels
@@ -85,9 +86,9 @@ def _data(msg: Any) -> np.ndarray:
 def image_array(msg: Any) -> np.ndarray:
     """uint8 (H, W, 3) RGB or (H, W) gray pixels of a ``sensor_msgs/Image``.
 
-    16-bit images keep their top 8 bits (``>> 8``), as :func:`service.client.bag.image_array`
-    does. Raises :class:`UnusableEncodingError` for other encodings and :class:`BadImageError` when
-    ``height``, ``width``, ``step`` and the data's length do not fit together.
+    16-bit images keep their top 8 bits (``>> 8``). Raises :class:`UnusableEncodingError` for
+    other encodings and :class:`BadImageError` when ``height``, ``width``, ``step`` and the
+    data's length do not fit together.
     """
     encoding = str(msg.encoding)
     if encoding not in ENCODINGS:
@@ -118,8 +119,14 @@ def image_array(msg: Any) -> np.ndarray:
     return np.ascontiguousarray(pixels[:, :, :3])
 
 
-def compressed_image(msg: Any) -> InputImage:
-    """An :class:`InputImage` of a ``sensor_msgs/CompressedImage`` (PNG or JPEG, its size from
+def raw_image(msg: Any) -> CameraImage:
+    """A :class:`CameraImage` of a ``sensor_msgs/Image`` (see :func:`image_array`)."""
+    pixels = image_array(msg)
+    return CameraImage(height=int(pixels.shape[0]), width=int(pixels.shape[1]), pixels=pixels)
+
+
+def compressed_image(msg: Any) -> CameraImage:
+    """A :class:`CameraImage` of a ``sensor_msgs/CompressedImage`` (PNG or JPEG, its size from
     the header without decoding). ``compressedDepth`` (16-bit depth maps) is refused."""
     fmt = str(getattr(msg, "format", ""))
     if "compressedDepth" in fmt:
@@ -137,13 +144,7 @@ def compressed_image(msg: Any) -> InputImage:
         raise BadImageError(f"compressed image ({fmt or 'no format'}) is not a readable PNG/JPEG: {exc}") from exc
     if kind not in ("PNG", "JPEG"):
         raise UnusableEncodingError(f"compressed image is {kind}, the service takes PNG or JPEG")
-    return InputImage(height=int(height), width=int(width), encoded=data)
-
-
-def raw_image(msg: Any) -> InputImage:
-    """An :class:`InputImage` of a ``sensor_msgs/Image`` (see :func:`image_array`)."""
-    pixels = image_array(msg)
-    return InputImage(height=int(pixels.shape[0]), width=int(pixels.shape[1]), pixels=pixels)
+    return CameraImage(height=int(height), width=int(width), encoded=data)
 
 
 def decode(data: bytes) -> np.ndarray:
