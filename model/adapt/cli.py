@@ -2,11 +2,13 @@
 
 Usage::
 
-    python -m model.adapt --weights weights/cfnet_synthetic.fp16.pt --pairs /data/fleet7/pairs \\
+    python -m model.adapt --weights weights/cfnet_synthetic.fp16.pt --bag /data/fleet7/run1 --bag /data/fleet7/run2 \\
         --out weights/fleet7.fp16.pt [--config configs/adapt/fleet.yaml] [--resume auto] [key=value ...]
+    python -m model.adapt --weights weights/cfnet_synthetic.fp16.pt --pairs /data/fleet7/pairs --out ...
 
 ``--pairs DIR`` is a folder with ``left/`` and ``right/`` (pairs matched by file name, in name
-order); ``--bag PATH`` a rosbag2 recording (once its reader has landed: docs/adapt.md). ``--config``
+order); ``--bag PATH`` a rosbag2 recording of the rectified images and their camera_info (repeat
+for several; ``--left-topic`` etc. name the topics, as the client's ``--bag`` does). ``--config``
 is a YAML recipe of :class:`model.adapt.config.AdaptConfig` (without one, the defaults: the
 settings chosen on the rendered new camera, docs/adapt.md); ``key=value`` overrides any entry
 (``steps=50 losses.proxy=0.5``). The run's checkpoints and ``report.json`` go to
@@ -23,6 +25,7 @@ last step, checkpointed (resume to finish).
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import os
 import sys
@@ -52,7 +55,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--weights", help="the starting weights (overrides the recipe's)")
     inputs = p.add_mutually_exclusive_group()
     inputs.add_argument("--pairs", help="a folder with left/ and right/ of rectified pairs")
-    inputs.add_argument("--bag", help="a rosbag2 recording (folder with metadata.yaml)")
+    inputs.add_argument(
+        "--bag", action="append", help="a rosbag2 recording (its folder, with metadata.yaml); repeat for several"
+    )
+    p.add_argument("--left-topic", help="with --bag: the left rectified image topic (default /stereo/left/image_rect)")
+    p.add_argument("--right-topic", help="with --bag: the right one (default /stereo/right/image_rect)")
+    p.add_argument("--left-info-topic", help="with --bag: the left camera_info topic (default: beside the image's)")
+    p.add_argument("--right-info-topic", help="with --bag: the right camera_info topic (default: beside the image's)")
     p.add_argument("--out", required=True, help="the adapted weights file to write, e.g. weights/fleet7.fp16.pt")
     p.add_argument("--resume", help="'auto' (the run's latest checkpoint) or a checkpoint path")
     p.add_argument("overrides", nargs="*", help="key=value recipe overrides (dotted keys, YAML values)")
@@ -69,9 +78,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     if a.weights:
         overrides.append(f"weights={a.weights}")
     if a.pairs:
-        overrides.append(f"source={{type: folder, root: '{a.pairs}'}}")
+        overrides.append(f"source={json.dumps({'type': 'folder', 'root': str(a.pairs)})}")
     if a.bag:
-        overrides.append(f"source={{type: rosbag2, path: '{a.bag}'}}")
+        bag = {"type": "rosbag2", "paths": [str(p) for p in a.bag]}
+        for key in ("left_topic", "right_topic", "left_info_topic", "right_info_topic"):
+            if getattr(a, key):
+                bag[key] = getattr(a, key)
+        overrides.append(f"source={json.dumps(bag)}")  # JSON is YAML
+    elif any(getattr(a, k) for k in ("left_topic", "right_topic", "left_info_topic", "right_info_topic")):
+        build_parser().error("the topic options go with --bag")
     if not any(o.startswith("name=") for o in overrides):
         overrides.insert(0, f"name={Path(a.out).name.split('.')[0]}")
     try:

@@ -9,9 +9,9 @@ its content (:meth:`PairSource.fingerprint`, the weights' lineage records it). S
   file name and ordered by it (``python -m service.client`` reads the same layout);
 * :class:`SyntheticSource`: the generator's scenes with their ground truth dropped, for measuring
   adaptation on a rendered camera (configs/adapt/newcamera.yaml), never for a fleet;
-* rosbag2 recordings: not here yet. The reader is the neutral ``cfnet_recordings`` package
-  (being written, torch-free, importable by ``model``); until it lands, ``type: rosbag2`` is an
-  error that says so. docs/adapt.md shows how to turn a bag into a folder of pairs meanwhile.
+* :class:`BagSource`: rosbag2 recordings (SQLite or MCAP) of the four topics, read through
+  ``cfnet_recordings`` (the ROS 2 node's and the client's own pairing and camera rule), so that a
+  recording gives adaptation the pairs the node would have answered.
 
 :func:`check_source` reads every pair once and raises :class:`RecordingError` for an unreadable
 or corrupt image, left and right views of different sizes, pairs of different sizes, pairs smaller
@@ -27,6 +27,10 @@ import hashlib
 import json
 import logging
 import math
+import os
+import shutil
+import tempfile
+import weakref
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,6 +44,7 @@ from model.data.synthetic import SyntheticConfig
 from model.data.types import StereoSample
 
 __all__ = [
+    "BagSource",
     "FolderSource",
     "PairSource",
     "RecordingError",
@@ -164,6 +169,96 @@ class SyntheticSource(PairSource):
         return self._scenes.cfg.height, self._scenes.cfg.width
 
 
+class BagSource(PairSource):
+    """The stereo pairs of one or more rosbag2 recordings, in recording order (each bag in stamp order).
+
+    The bags are read once here, through :class:`cfnet_recordings.StereoBag`: every pair's images
+    and its camera (each side's camera_info of the pair's stamp). The pixels are kept as lossless
+    PNGs in a scratch folder (removed when the source is), which the data workers read. A bag that
+    cannot be read, one without camera_info on the topics, a pair whose two images differ in size
+    and images of an unusable encoding are a :class:`RecordingError`; pairs whose camera_info did
+    not come in time are used (their pixels are all adaptation needs) and counted in the log.
+
+    Args:
+        paths: rosbag2 folders (or ROS 1 ``.bag`` files).
+        left_topic, right_topic: the rectified image topics.
+        left_info_topic, right_info_topic: their camera_info topics (default: beside the images,
+            image_transport's naming).
+    """
+
+    def __init__(
+        self,
+        paths: str | Path | Sequence[str | Path],
+        left_topic: str = "/stereo/left/image_rect",
+        right_topic: str = "/stereo/right/image_rect",
+        left_info_topic: str | None = None,
+        right_info_topic: str | None = None,
+    ) -> None:
+        import cv2
+
+        import cfnet_recordings
+
+        self.paths = [Path(p) for p in ([paths] if isinstance(paths, str | Path) else paths)]
+        if not self.paths:
+            raise RecordingError("a rosbag2 source needs at least one recording")
+        self.name = "rosbag2/" + "+".join(p.name for p in self.paths)
+        self._scratch = Path(tempfile.mkdtemp(prefix="cfnet-adapt-bag-"))
+        # a forked data worker that drops its copy of the source must not remove the main process's files
+        weakref.finalize(self, _remove_scratch, self._scratch, os.getpid())
+        self.pairs: list[tuple[Path, Path, str]] = []
+        self.cameras: set[tuple[float, float]] = set()
+        without_camera = 0
+        for bag_path in self.paths:
+            bag = cfnet_recordings.StereoBag(
+                bag_path, left_topic, right_topic, left_info_topic=left_info_topic, right_info_topic=right_info_topic
+            )
+            try:
+                for pair in bag.pairs():
+                    name = f"{len(self.pairs):06d}-{pair.name}"
+                    files = self._scratch / f"{name}_left.png", self._scratch / f"{name}_right.png"
+                    for image, file in zip((pair.left, pair.right), files, strict=True):
+                        pixels = image.rgb()[:, :, ::-1]  # OpenCV writes BGR
+                        cv2.imwrite(str(file), np.ascontiguousarray(pixels), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+                    self.pairs.append((files[0], files[1], pair.name))
+                    if pair.camera is None:
+                        without_camera += 1
+                    else:
+                        self.cameras.add((round(pair.camera.fx, 3), round(pair.camera.baseline_m, 6)))
+            except (cfnet_recordings.RecordingError, ValueError) as e:
+                raise RecordingError(str(e)) from e  # cfnet_recordings' message names the bag and why
+        if without_camera:
+            logger.warning("%s: %d of %d pair(s) had no camera_info of their stamp (used all the same)",
+                           self.name, without_camera, len(self.pairs))  # fmt: skip
+        if len(self.cameras) > 1:
+            logger.warning("%s: %d different cameras (f, baseline) in the recordings: %s",
+                           self.name, len(self.cameras), sorted(self.cameras))  # fmt: skip
+
+    def __len__(self) -> int:
+        return len(self.pairs)
+
+    def __getitem__(self, index: int) -> StereoSample:
+        left_p, right_p, name = self.pairs[index]
+        return _sample(read_image(left_p), read_image(right_p), name)
+
+    def fingerprint(self) -> str:
+        h = hashlib.sha256(b"cfnet-pairs-rosbag2\0")
+        for bag_path in self.paths:
+            files = sorted(p for p in bag_path.rglob("*") if p.is_file()) if bag_path.is_dir() else [bag_path]
+            for p in files:
+                h.update(f"{p.relative_to(bag_path) if bag_path.is_dir() else p.name}\0".encode())
+                _file_sha256(p, h)
+        return h.hexdigest()
+
+    def describe(self) -> str:
+        cams = ", ".join(f"f {f:g} px, baseline {b:g} m" for f, b in sorted(self.cameras)) or "camera unknown"
+        return f"rosbag2 {', '.join(str(p.resolve()) for p in self.paths)} ({len(self)} pairs; {cams})"
+
+
+def _remove_scratch(path: Path, owner_pid: int) -> None:
+    if os.getpid() == owner_pid:
+        shutil.rmtree(path, ignore_errors=True)
+
+
 def _sample(left: np.ndarray, right: np.ndarray, name: str) -> StereoSample:
     if left.shape != right.shape:
         raise RecordingError(f"pair {name}: left {left.shape[1]}x{left.shape[0]} and right "
@@ -172,8 +267,9 @@ def _sample(left: np.ndarray, right: np.ndarray, name: str) -> StereoSample:
 
 
 def build_source(spec: Mapping[str, Any]) -> PairSource:
-    """A source from its spec: ``{type: folder, root}``, ``{type: synthetic, <generator keys>,
-    length, seed}`` or ``{type: rosbag2, ...}`` (not yet: see the module docstring)."""
+    """A source from its spec: ``{type: folder, root}``, ``{type: rosbag2, paths, left_topic,
+    right_topic, left_info_topic, right_info_topic}`` or ``{type: synthetic, <generator keys>,
+    length, seed}``."""
     spec = dict(spec)
     kind = spec.pop("type", None)
     if kind == "folder":
@@ -181,11 +277,8 @@ def build_source(spec: Mapping[str, Any]) -> PairSource:
     if kind == "synthetic":
         return SyntheticSource(spec)
     if kind == "rosbag2":
-        raise RecordingError(
-            "rosbag2 recordings are not readable yet: their reader (the cfnet_recordings package) has not "
-            "landed; export the bag's pairs to a folder with left/ and right/ (docs/adapt.md) and use type: folder"
-        )
-    raise RecordingError(f"unknown source type {kind!r}; known: folder, synthetic (rosbag2 once its reader lands)")
+        return BagSource(**spec)
+    raise RecordingError(f"unknown source type {kind!r}; known: folder, rosbag2, synthetic")
 
 
 @dataclass(frozen=True)

@@ -3,6 +3,7 @@ rosbag2 written as a camera driver writes one (rosbags, no ROS)."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
@@ -49,6 +50,7 @@ def write_stereo_bag(
     cx_right: float = CX,
     right_size: tuple[int, int] = (H, W),
     zero_p: bool = False,
+    frames: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> None:
     """A stereo bag as a camera driver writes one: per frame the left and right image (rgb8 and
     bgr8 of :func:`tests.service.fakes.pair` ``(300 + i)``, the right stamped up to 1 µs·i later)
@@ -57,7 +59,8 @@ def write_stereo_bag(
     ``without_info``. ``focal`` may change per frame (a zoom), to show each pair gets the info of
     its own stamp; the left principal point is at x = 64 px, the right one at ``cx_right``.
     ``right_size``: the right images' (H, W) (a crop of the pair's right image); ``zero_p``: the
-    infos' P all zeros (an uncalibrated driver's, K still set)."""
+    infos' P all zeros (an uncalibrated driver's, K still set). ``frames``: each frame's (left,
+    right) uint8 (H, W, 3) RGB images instead of ``pair(300 + i)`` (a scene with a disparity)."""
     store = get_typestore(Stores.ROS2_HUMBLE)
     t = store.types
     focals = focal if isinstance(focal, list) else [focal] * len(stamps)
@@ -84,7 +87,7 @@ def write_stereo_bag(
             return f"/stereo/{side}/camera_info", ns, store.serialize_cdr(message, "sensor_msgs/msg/CameraInfo")
 
         for i, ns in enumerate(stamps):
-            left, right = pair(300 + i)
+            left, right = pair(300 + i) if frames is None else frames[i]
             right = right[: right_size[0], : right_size[1]]
             messages = []
             for side, image, offset in (("left", left, 0), ("right", right[:, :, ::-1], 1000 * i)):

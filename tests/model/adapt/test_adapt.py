@@ -195,8 +195,8 @@ def test_sources_check_split_and_fingerprint(tmp_path: Path) -> None:
     )
     from model.adapt.sources import build_source
 
-    with pytest.raises(RecordingError, match="not readable yet"):
-        build_source({"type": "rosbag2", "path": str(tmp_path)})
+    with pytest.raises(RecordingError, match="unknown source type 'kitti'; known: folder, rosbag2, synthetic"):
+        build_source({"type": "kitti"})
 
 
 def test_settings_are_checked(tmp_path: Path) -> None:
@@ -233,3 +233,64 @@ def test_a_stopped_run_checkpoints_and_writes_no_weights(tmp_path: Path) -> None
     assert adapter.run(out) is None and not out.exists()
     again = Adapter(load_adapt_config(None, tiny(tmp_path, pairs)), resume="auto")
     assert again.step == 0 and again.before == adapter.before  # the start's score was kept
+
+
+def write_bag(path: Path, n: int, **kw: object) -> list[tuple[np.ndarray, np.ndarray]]:
+    """A rosbag2 of ``n`` generated 64×128 scenes on the four topics, as a camera driver writes it."""
+    from rosbags.rosbag2 import StoragePlugin
+
+    from tests.recordings.support import STAMP0, write_stereo_bag
+
+    ds = SyntheticDataset(SyntheticConfig(**SCENES), length=n, seed=5)  # type: ignore[arg-type]
+    frames = [(ds[i].left, ds[i].right) for i in range(n)]
+    stamps = [STAMP0 + i * 100_000_000 for i in range(n)]
+    write_stereo_bag(path, StoragePlugin.MCAP, stamps, 100.0, 0.12, frames=frames, **kw)  # type: ignore[arg-type]
+    return frames
+
+
+def test_bag_source_reads_the_pairs_and_their_camera(tmp_path: Path) -> None:
+    from model.adapt.sources import BagSource, build_source
+
+    frames = write_bag(tmp_path / "run1", 5)
+    src = build_source({"type": "rosbag2", "paths": [str(tmp_path / "run1")]})
+    assert isinstance(src, BagSource) and len(src) == 5
+    for i, (left, right) in enumerate(frames):  # lossless, in stamp order, no ground truth
+        s = src[i]
+        assert np.array_equal(s.left, left) and np.array_equal(s.right, right) and s.disparity is None
+    assert "5 pairs; f 100 px, baseline 0.12 m" in src.describe()
+    assert check_source(src, 4, (64, 128)) == (64, 128)
+    # the fingerprint is the recording's bytes: the same bag gives the same, another bag another
+    assert src.fingerprint() == BagSource(tmp_path / "run1").fingerprint()
+    write_bag(tmp_path / "run2", 4)
+    both = BagSource([tmp_path / "run1", tmp_path / "run2"])
+    assert len(both) == 9 and both.fingerprint() != src.fingerprint()
+    scratch = src._scratch
+    assert scratch.is_dir()
+    del src
+    import gc
+
+    gc.collect()
+    assert not scratch.exists()  # the PNG copies go with the source
+
+
+def test_bag_errors_are_clear_and_write_nothing(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    def adapt(bag: Path) -> str:
+        out = tmp_path / "never.fp16.pt"
+        args = ["--out", str(out), "--bag", str(bag), *tiny(tmp_path, tmp_path)[2:]]  # tiny()'s settings, no folder
+        assert main(args) == EXIT_INPUT
+        assert not out.exists() and not (tmp_path / "run").exists()
+        return capsys.readouterr().err
+
+    write_bag(tmp_path / "noinfo", 5, infos=None)
+    assert "no camera_info on" in adapt(tmp_path / "noinfo")
+    write_bag(tmp_path / "sizes", 5, right_size=(64, 120))
+    assert "the left image is 128x64 but the right one 120x64" in adapt(tmp_path / "sizes")
+    write_bag(tmp_path / "short", 3)
+    assert "3 pair(s), too short" in adapt(tmp_path / "short")
+    write_bag(tmp_path / "corrupt", 5)
+    for f in (tmp_path / "corrupt").glob("*.mcap"):
+        f.write_bytes(f.read_bytes()[:200])
+    assert "not a readable bag" in adapt(tmp_path / "corrupt")
+    assert "no such bag" in adapt(tmp_path / "nowhere")
+    (tmp_path / "folder").mkdir()
+    assert "a folder without metadata.yaml, not a rosbag2 recording" in adapt(tmp_path / "folder")
