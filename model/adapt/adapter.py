@@ -118,11 +118,14 @@ class Adapter(Trainer):
         activation, max_disparity = _network_of(parent)
         self.parent_id = parent.weights_id
         source = build_source(cfg.source)
-        size = check_source(source, cfg.safety.min_pairs, cfg.crop)
-        self.split: SourceSplit = split_source(source, size, cfg.safety.heldout_fraction)
+        safety = cfg.safety
+        size = check_source(source, 1 if safety.test_time else safety.min_pairs, cfg.crop)
+        self.split: SourceSplit = split_source(source, size, safety.heldout_fraction, safety.test_time)
         self.recordings_sha256 = source.fingerprint()
+        if safety.test_time:
+            logger.warning("test-time adaptation: the %d pair(s) are adapted on and scored, none held out", len(source))
         logger.info(
-            "recordings %s: %d pairs of %dx%d (sha256 %s…), %d adapted on, %d held out",
+            "recordings %s: %d pairs of %dx%d (sha256 %s…), %d adapted on, %d scored",
             source.name, len(source), size[1], size[0], self.recordings_sha256[:12],
             len(self.split.train), len(self.split.heldout),
         )  # fmt: skip

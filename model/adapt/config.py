@@ -104,6 +104,9 @@ class Safety:
         tolerance_photometric, tolerance_lr, tolerance_sgbm: how much worse than the start each
             held-out metric may be and the weights still be written (absolute: photometric error,
             then percentage points); 0: any worsening refuses them.
+        test_time: test-time adaptation: the pairs are adapted on *and* scored, nothing is held
+            out (the weights are for answering these very pairs, and say so in their lineage's
+            settings); a single pair is then enough (``min_pairs`` is not applied).
     """
 
     heldout_fraction: float = 0.2
@@ -112,6 +115,7 @@ class Safety:
     tolerance_photometric: float = 0.0
     tolerance_lr: float = 0.0
     tolerance_sgbm: float = 0.0
+    test_time: bool = False
 
     def __post_init__(self) -> None:
         if not 0 < self.heldout_fraction < 1:

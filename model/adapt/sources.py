@@ -329,9 +329,14 @@ def check_source(source: PairSource, min_pairs: int, crop: tuple[int, int]) -> t
     return size
 
 
-def split_source(source: PairSource, size: tuple[int, int], heldout_fraction: float) -> SourceSplit:
-    """The last ``heldout_fraction`` of the pairs (at least one) held out, the rest adapted on."""
+def split_source(
+    source: PairSource, size: tuple[int, int], heldout_fraction: float, test_time: bool = False
+) -> SourceSplit:
+    """The last ``heldout_fraction`` of the pairs (at least one) held out, the rest adapted on;
+    ``test_time``: every pair both adapted on and scored (test-time adaptation, declared)."""
     n = len(source)
+    if test_time:
+        return SourceSplit(source, range(n), range(n), size[0], size[1])
     held = max(1, math.ceil(n * heldout_fraction))
     if held >= n:
         raise RecordingError(f"{source.name}: {n} pair(s) leave none to adapt on after holding out {held}")

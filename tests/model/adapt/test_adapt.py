@@ -178,6 +178,15 @@ def test_sources_check_split_and_fingerprint(tmp_path: Path) -> None:
     assert list(split.train) == [0, 1, 2, 3] and list(split.heldout) == [4]  # the tail: time order
     with pytest.raises(RecordingError, match="leave none to adapt on"):
         split_source(src, (64, 128), 0.99)
+    # test-time adaptation: every pair adapted on and scored, one pair is enough
+    both = split_source(src, (64, 128), 0.2, test_time=True)
+    assert list(both.train) == list(both.heldout) == [0, 1, 2, 3, 4]
+    one = write_pairs(tmp_path / "one", 1)
+    cfg = load_adapt_config(None, [*tiny(tmp_path, one), "safety.test_time=true"])
+    adapter = Adapter(cfg)
+    assert list(adapter.split.train) == list(adapter.split.heldout) == [0] and len(adapter.heldout_pairs()) == 1
+    with pytest.raises(RecordingError, match="too short"):
+        Adapter(load_adapt_config(None, tiny(tmp_path, one)))
     # the fingerprint follows the bytes, not the names' order of listing or the folder's name
     before = src.fingerprint()
     copy = write_pairs(tmp_path / "copy", 5)
