@@ -41,7 +41,6 @@ SCORING = {"seed": 24200, "length": 16}
 VARIANTS: dict[str, list[str]] = {
     "photometric": [],
     "photometric+sgbm": ["losses.proxy=0.05"],
-    "photometric+sgbm+anchor": ["losses.proxy=0.05", "losses.anchor=1.0e-4"],
     "photometric+sgbm+gate": ["losses.proxy=0.05", "losses.gate_px=2.0"],
 }
 
@@ -68,7 +67,8 @@ def _score(weights: Path | None, dataset: Any, max_disparity: int, threads: int)
     return {"metrics": s.metrics, "per_image_epe": s.per_image_epe, "pairs": s.pairs}
 
 
-def _run_variant(name: str, overrides: list[str], dataset: Any) -> dict[str, Any]:
+def _run_variant(name: str, overrides: list[str], dataset: Any) -> dict[str, Any] | None:
+    """Adapt and score one variant; None when a signal stopped it (run the script again to go on)."""
     import torch
 
     from model.adapt import Adapter, AdaptRefusedError, load_adapt_config
@@ -80,13 +80,13 @@ def _run_variant(name: str, overrides: list[str], dataset: Any) -> dict[str, Any
     adapter = Adapter(cfg, resume="auto")
     refused: list[str] = []
     try:
-        result = adapter.run(weights)
+        if adapter.run(weights) is None:
+            return None
     except AdaptRefusedError as e:
         refused = e.reasons
-        result = None
     report = json.loads((folder / "report.json").read_text())
     scored = weights
-    if result is None:  # refused: score the last checkpoint anyway, to judge the refusal
+    if refused:  # score the refused weights anyway, to judge the refusal
         scored = folder / "refused.fp16.pt"
         net = adapter.net
         meta = WeightsMeta(adapter.activation, adapter.cfg.max_disparity, adapter.step, "refused", adapter.parent_id)
@@ -171,6 +171,8 @@ def main() -> int:
         if path.is_file():
             continue
         result = _run_variant(name, overrides, dataset)
+        if result is None:
+            return 4
         path.write_text(json.dumps(result, indent=1))
         logging.info("%s: labeled EPE %.3f px", name, result["labeled"]["metrics"]["epe"])
     sys.stdout.write(_report() + "\n")
