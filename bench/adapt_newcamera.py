@@ -11,6 +11,10 @@ on :data:`SCORING` pairs of the same domain that adaptation never saw (seed 2420
 starting weights and StereoSGBM. A refused variant (worse on its own held-out pairs) is scored
 anyway from its last checkpoint, marked as refused, to show whether the label-free check was right.
 
+The rule that picks the settings (written after the first two variants had run, before the third
+finished): the lowest labeled EPE among the variants whose bad-1, bad-2 and bad-3 are each no
+worse than the start's; none passing, the start stays (no setting is recommended).
+
 The table: EPE, bad-1/2/3 pooled over the scoring pairs' pixels, the EPE's change from the start
 with the standard error of the per-pair paired differences, the label-free held-out metrics
 before -> after, and CPU seconds per step (this process, the data worker excluded).
