@@ -41,9 +41,10 @@ MAX_DISPARITY = 96
 OUT = ROOT / "runs" / "adapt" / "newcamera"
 #: labeled pairs of the domain that no variant adapts on: the recipe's source at another seed
 SCORING = {"seed": 24200, "length": 16}
-#: name → overrides of the recipe, run in this order (the first is the recipe as it stands)
+#: name → overrides of the recipe, run in this order ("photometric+sgbm" is the recipe as it stands:
+#: the variant the rule below chose)
 VARIANTS: dict[str, list[str]] = {
-    "photometric": [],
+    "photometric": ["losses.proxy=0"],
     "photometric+sgbm": ["losses.proxy=0.05"],
     "photometric+sgbm+gate": ["losses.proxy=0.05", "losses.gate_px=2.0"],
 }

@@ -50,10 +50,13 @@ num_threads: 2
 num_workers: 1
 sgbm_max_disparity: 80
 checkpoint_minutes: 5
+# the settings chosen here (bench/adapt_newcamera.py's rule: the lowest labeled EPE among the
+# variants no worse than the start at bad-1, bad-2 and bad-3; docs/adapt.md §4)
 losses:
   photometric: 1.0
   smoothness: 0.05
   outputs: all
+  proxy: 0.05
 safety:
   heldout_fraction: 0.2
   max_pairs: 8

@@ -32,7 +32,8 @@ def _number(name: str, value: Any) -> float:
 
 @dataclass(frozen=True)
 class Losses:
-    """The adaptation loss: Σ weight·term, each term unweighted in its own unit.
+    """The adaptation loss: Σ weight·term, each term unweighted in its own unit. The defaults are
+    the settings chosen on the rendered new camera (configs/adapt/newcamera.yaml, docs/adapt.md §4).
 
     Attributes:
         photometric: weight of the SSIM + L1 reconstruction of the left view from the right one
@@ -57,9 +58,9 @@ class Losses:
     """
 
     photometric: float = 1.0
-    smoothness: float = 0.1
+    smoothness: float = 0.05
     outputs: Outputs = "all"
-    proxy: float = 0.0
+    proxy: float = 0.05
     proxy_uniqueness: int = 15
     proxy_lr_px: float = 1.0
     anchor: float = 0.0
@@ -134,7 +135,8 @@ class Safety:
 
 @dataclass(frozen=True)
 class AdaptConfig:
-    """One adaptation. Field names are the YAML keys.
+    """One adaptation. Field names are the YAML keys; the defaults of the run's length, crop and
+    learning rate are those chosen on the rendered new camera (docs/adapt.md §4).
 
     Attributes:
         name: the run's name; its checkpoints and report go to ``out_dir`` (default ``runs/adapt/<name>``).
@@ -159,10 +161,10 @@ class AdaptConfig:
     name: str
     weights: str
     source: dict[str, Any]
-    steps: int = 200
+    steps: int = 80
     batch_size: int = 1
     crop: tuple[int, int] = (128, 256)
-    lr: float = 2e-5
+    lr: float = 5e-5
     seed: int = 1
     device: str = "cpu"
     num_threads: int = 2

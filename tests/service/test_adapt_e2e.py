@@ -95,7 +95,11 @@ def test_record_adapt_serve_answer(adapted: tuple[Path, Path, Path], server: Ser
     assert lineage["recordings_sha256"] == recording.fingerprint()
     assert "rosbag2" in lineage["recordings"] and "f 100 px, baseline 0.12 m" in lineage["recordings"]
     assert (lineage["pairs"], lineage["heldout_pairs"], lineage["steps"]) == (4, 2, 2)
-    assert {x["name"] for x in lineage["losses"]} == {"photometric", "smoothness"}
+    assert {x["name"]: x["weight"] for x in lineage["losses"]} == {
+        "photometric": 1.0,
+        "smoothness": 0.05,
+        "proxy": 0.05,
+    }
     assert lineage["settings"]["source"] == {"type": "rosbag2", "paths": [str(bag)]}
     assert lineage["heldout_after"]["pairs"] == 2
     report = json.loads((run / "report.json").read_text())

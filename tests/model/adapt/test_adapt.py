@@ -57,12 +57,12 @@ def tiny(tmp_path: Path, pairs: Path, **kw: object) -> list[str]:
 def test_adapted_weights_carry_their_lineage_and_resume_goes_on(tmp_path: Path) -> None:
     torch.set_num_threads(1)
     pairs = write_pairs(tmp_path / "pairs", 6)
-    # every loss on at once: each is computed, logged, and the step stays finite
-    replay = "{type: synthetic, length: 4, seed: 9, height: 64, width: 128, max_disparity: 30}"
+    # every loss but the replay (the refusal test runs that one) on at once: each is computed,
+    # logged, and the step stays finite
     overrides = tiny(
         tmp_path, pairs, **{"losses.proxy": 0.05, "losses.anchor": 1e-4, "losses.gate_px": 3.0,
-                            "losses.replay": 0.1, "losses.replay_data": replay, "safety.tolerance_photometric": 1.0,
-                            "safety.tolerance_lr": 100, "safety.tolerance_sgbm": 100},
+                            "safety.tolerance_photometric": 1.0, "safety.tolerance_lr": 100,
+                            "safety.tolerance_sgbm": 100},
     )  # fmt: skip
     cfg = load_adapt_config(None, overrides)
     out = tmp_path / "adapted.fp16.pt"
@@ -73,7 +73,7 @@ def test_adapted_weights_carry_their_lineage_and_resume_goes_on(tmp_path: Path) 
     records = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in records] == [1, 2]
     terms = records[-1]["adapt"]
-    assert set(terms) == {"photometric", "smoothness", "proxy", "anchor", "replay"}
+    assert set(terms) == {"photometric", "smoothness", "proxy", "anchor"}
     assert all(np.isfinite(v) for v in terms.values()) and terms["photometric"] > 0 and terms["anchor"] > 0
     # the file: the reference format, fp16, and the lineage in its cfnet entry
     ck = load_checkpoint(out)
@@ -97,11 +97,11 @@ def test_adapted_weights_carry_their_lineage_and_resume_goes_on(tmp_path: Path) 
     assert pred.weights_id == result.weights_id and pred.checkpoint_meta["lineage"]["steps"] == 2
     report = json.loads((tmp_path / "run" / "report.json").read_text())
     assert report["written"] == str(out) and report["refused"] == [] and report["cpu_s_per_step"] > 0
-    # resume: the same run with one step more goes on from step 2, and re-scores nothing it kept
+    # resume: the same run with more steps goes on from step 2 with what it kept (the start's score,
+    # the loss windows); the step after a resume is the trainer's, bit for bit (tests/model/train)
     more = Adapter(load_adapt_config(None, [*overrides, "steps=3"]), resume="auto")
-    assert more.step == 2 and more.before == adapter.before
-    assert more.run(tmp_path / "more.fp16.pt") is not None
-    assert load_checkpoint(tmp_path / "more.fp16.pt").extra["cfnet"]["lineage"]["steps"] == 3
+    assert (more.step, more.total_steps) == (2, 3) and more.before == adapter.before
+    assert more.loss_first == adapter.loss_first and list(more._recent) == list(adapter._recent)
     # ... but not with other settings or other recordings
     with pytest.raises(ValueError, match=r"other settings \(lr\)"):
         Adapter(load_adapt_config(None, [*overrides, "lr=1.0e-3"]), resume="auto")
@@ -115,9 +115,14 @@ def test_worse_weights_are_refused_and_not_written(tmp_path: Path, capsys: pytes
     torch.set_num_threads(1)
     pairs = write_pairs(tmp_path / "pairs", 4)
     out = tmp_path / "ruined.fp16.pt"
-    # a learning rate 500 times too large wrecks the weights in two steps: the held-out check says so
-    code = main(["--out", str(out), *tiny(tmp_path, pairs, lr=0.01, **{"safety.heldout_fraction": 0.25})])
+    # a learning rate 200 times too large wrecks the weights in two steps: the held-out check says so
+    # (with a replayed labeled scene each step, which does not save them at that rate)
+    replay = "{type: synthetic, length: 4, seed: 9, height: 64, width: 128, max_disparity: 30}"
+    settings = {"lr": 0.01, "losses.replay": 0.1, "losses.replay_data": replay}
+    code = main(["--out", str(out), *tiny(tmp_path, pairs, **settings)])
     assert code == EXIT_REFUSED and not out.exists()
+    records = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert records[-1]["adapt"]["replay"] > 0 and np.isfinite(records[-1]["adapt"]["replay"])
     err = capsys.readouterr().err
     assert "score worse than the start" in err and "held-out photometric rose from" in err
     report = json.loads((tmp_path / "run" / "report.json").read_text())
@@ -214,7 +219,7 @@ def test_settings_are_checked(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="multiples of 32"):
         AdaptConfig(**base, crop=(100, 256))  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="no loss teaches anything"):
-        Losses(photometric=0.0)
+        Losses(photometric=0.0, proxy=0.0)
     with pytest.raises(ValueError, match="needs losses"):
         Losses(replay=0.5)
     with pytest.raises(ValueError, match="held out"):  # replayed scenes are training: no held-out photographs
@@ -231,6 +236,10 @@ def test_settings_are_checked(tmp_path: Path) -> None:
     # the measured recipe reads, and its settings are what the docs say
     recipe = load_adapt_config(Path(__file__).resolve().parents[3] / "configs" / "adapt" / "newcamera.yaml")
     assert recipe.source["photo_sources"] == ["opencv"] and recipe.crop == (128, 256)
+    # ... and the command's defaults are the settings chosen there (docs/adapt.md §4)
+    default = AdaptConfig(**base)  # type: ignore[arg-type]
+    assert recipe.losses == default.losses
+    assert (recipe.steps, recipe.lr, recipe.crop, recipe.batch_size) == (default.steps, default.lr, default.crop, 1)
 
 
 def test_a_stopped_run_checkpoints_and_writes_no_weights(tmp_path: Path) -> None:
