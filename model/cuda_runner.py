@@ -27,9 +27,9 @@ and *download* (waits on the compute; device maps → pinned host maps, non-bloc
 :class:`PendingBatch` whose :meth:`~PendingBatch.result` waits for the download and crops each pair
 back to its own size. So when a caller submits batch k+1 before it takes the result of batch k,
 batch k+1's host copy, upload and normalisation run while batch k computes, and batch k's download
-and cropping run while batch k+1 computes (service/worker.py does this when the engine hands it
-two batches, ``batches_per_worker`` ≥ 2). With one batch at a time nothing crosses batches: the
-copies then add to the forward (per 384×1248 pair 2.9 MB up and 11.5 MB down).
+and cropping run while batch k+1 computes (service/workers/process.py does this when the engine
+hands it two batches, ``batches_per_worker`` ≥ 2). With one batch at a time nothing crosses
+batches: the copies then add to the forward (per 384×1248 pair 2.9 MB up and 11.5 MB down).
 
 Numerics: the eager path runs exactly the operations of ``Predictor._forward`` on the same input
 values, so its outputs are bit-for-bit those of the plain path. A CUDA graph replays the kernels
@@ -59,7 +59,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from model.cfnet import CFNet, CFNetOutput
+from model.cfnet import CFNet
+from model.maps import StereoMaps
 from model.preprocess import Padding, crop_top_right, padded_size, to_normalized_tensor
 
 logger = logging.getLogger(__name__)
@@ -72,13 +73,13 @@ MAX_GRAPHS = 16
 #: Eager passes on the compute stream before a capture: the first initialises cuDNN/cuBLAS handles
 #: and workspaces, the second runs with everything cached, as the capture will.
 WARMUP_PASSES = 2
-#: Output maps per pair, in CFNetOutput's field order.
+#: Output maps per pair, in StereoMaps' field order.
 N_MAPS = 6
 
 Key = tuple[int, int, int]  # (batch, padded height, padded width)
 
 
-def _fields(o: CFNetOutput) -> tuple[torch.Tensor, ...]:
+def _fields(o: StereoMaps[torch.Tensor]) -> tuple[torch.Tensor, ...]:
     return (o.disparity, o.uncertainty, o.disparity_s3, o.uncertainty_s3, o.disparity_s4, o.uncertainty_s4)
 
 

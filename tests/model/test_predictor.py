@@ -14,7 +14,8 @@ import torch
 from model.cfnet import CFNet
 from model.checkpoint import save_checkpoint
 from model.config import CFNetConfig
-from model.predictor import InputError, Prediction, Predictor, PredictorConfig
+from model.maps import StereoMaps
+from model.predictor import InputError, Predictor, PredictorConfig
 from model.preprocess import pad_top_right, to_normalized_tensor
 
 CFG = PredictorConfig(max_disparity=64, allow_random_weights=True, seed=0)
@@ -102,7 +103,7 @@ def test_config_validation() -> None:
     with pytest.raises(ValueError, match="random"):
         PredictorConfig()
     with pytest.raises(ValueError, match="CUDA"):
-        PredictorConfig(allow_random_weights=True, precision="fp16")  # bf16 runs on CPUs too (issue 12)
+        PredictorConfig(allow_random_weights=True, precision="fp16")  # bf16 runs on CPUs too (the fast path)
     with pytest.raises(ValueError, match="multiple of 32"):
         PredictorConfig(allow_random_weights=True, max_disparity=100)
 
@@ -135,7 +136,7 @@ def _gpu(precision: str = "fp32", **kw: Any) -> Predictor:
     return Predictor(dataclasses.replace(cfg, precision=precision))  # type: ignore[arg-type]
 
 
-def _bits_equal(a: Prediction, b: Prediction) -> bool:
+def _bits_equal(a: StereoMaps, b: StereoMaps) -> bool:
     return all(np.array_equal(getattr(a, m), getattr(b, m)) for m in MAPS)
 
 
@@ -237,10 +238,10 @@ def test_cuda_memory_stats_device_info_and_ieee_fp32() -> None:
     p = _gpu()
     p.predict_batch(*_batches()[0])
     stats = p.memory_stats()
-    assert stats is not None and stats["peak_allocated_bytes"] >= stats["allocated_bytes"] > 0
-    assert stats["reserved_bytes"] >= stats["allocated_bytes"]
+    assert stats is not None and stats.peak_allocated_bytes >= stats.allocated_bytes > 0
+    assert stats.reserved_bytes >= stats.allocated_bytes
     info = p.device_info()
-    assert str(info["uuid"]).startswith(("GPU-", "MIG-")) and int(info["total_memory_bytes"]) > 2**30
+    assert info is not None and str(info.uuid).startswith(("GPU-", "MIG-")) and info.total_memory_bytes > 2**30
     assert not torch.backends.cudnn.allow_tf32 and not torch.backends.cuda.matmul.allow_tf32
 
 

@@ -117,7 +117,7 @@ def test_record_adapt_serve_answer(adapted: tuple[Path, Path, Path], server: Ser
     with StereoClient(server.grpc_target, plaintext=True) as client:
         answer = client.predict(Frame(encode(left), encode(right), frame_id="f5"))
         info = client.model_info()
-    assert answer.ok and answer.metadata["weights_id"] == adapted_id
+    assert answer.ok and answer.metadata.weights_id == adapted_id
     assert info["weights_id"] == adapted_id and info["lineage"]["parent_weights_id"] == parent_id
     assert info["lineage"]["steps"] == 2 and json.loads(info["lineage"]["settings_json"]) == lineage["settings"]
     assert answer.disparity is not None and np.allclose(answer.disparity, disparity, atol=1e-4)

@@ -90,11 +90,14 @@ def test_adapted_weights_carry_their_lineage_and_resume_goes_on(tmp_path: Path) 
     assert lineage.settings["losses"]["gate_px"] == 3.0 and lineage.settings["crop"] == [64, 128]
     assert set(lineage.heldout_before) == {"photometric", "lr_inconsistent", "sgbm_disagree", "sgbm_pixels", "pairs"}
     assert all(v.dtype in (torch.float16, torch.int64) for v in ck.state_dict.values())
-    # the predictor serves them and reports the lineage in its metadata
+    # the predictor serves them and reports the lineage (the worker's BatchPredictor.lineage)
     from model.predictor import Predictor, PredictorConfig
 
     pred = Predictor(PredictorConfig(max_disparity=None, activation=None, checkpoint=str(out), num_threads=1))
     assert pred.weights_id == result.weights_id and pred.checkpoint_meta["lineage"]["steps"] == 2
+    assert pred.lineage is not None and pred.lineage["parent_weights_id"] == lineage.parent_weights_id
+    shipped = PredictorConfig(max_disparity=None, activation=None, checkpoint=str(SHIPPED), num_threads=1)
+    assert Predictor(shipped).lineage is None
     report = json.loads((tmp_path / "run" / "report.json").read_text())
     assert report["written"] == str(out) and report["refused"] == [] and report["cpu_s_per_step"] > 0
     # resume: the same run with more steps goes on from step 2 with what it kept (the start's score,

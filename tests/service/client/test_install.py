@@ -30,7 +30,7 @@ SERVER_ONLY = ("torch", "fastapi", "uvicorn", "starlette", "pydantic", "promethe
 #: The only files of ours a robot gets: the package's __init__ and the robot's room and the wire
 #: (the import contracts of pyproject.toml: the client imports only itself and the wire).
 ROBOT_FILES = ("service/__init__.py", "service/__pycache__/__init__.", "service/py.typed", "service/client/",
-               "service/wire/", "service/pb/", "service/ros2/", "cfnet_recordings/",
+               "service/wire/", "service/ros2/", "cfnet_recordings/",
                "../../../bin/cfnet-ros2")  # fmt: skip
 
 
@@ -134,7 +134,7 @@ def test_client_install_has_no_server_and_reaches_the_server(
     probe = (
         "import importlib.util, sys, service, service.client, service.client.cli, service.client.bag\n"
         "import cfnet_recordings\n"
-        "from service.pb.cfnet.v1 import stereo_depth_pb2\n"
+        "from service.wire.pb.cfnet.v1 import stereo_depth_pb2\n"
         "from service.wire.stubs import pb\n"
         "print(service.__file__)\n"
         "print(cfnet_recordings.__file__)\n"
