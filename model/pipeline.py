@@ -23,9 +23,9 @@ from __future__ import annotations
 
 import abc
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -191,6 +191,8 @@ class PairPipeline(abc.ABC):
     #: the precision that runs, and why it differs from the one asked for (None when it does not)
     precision: str
     precision_note: str | None = None
+    #: adapted weights' lineage (the weights file's ``cfnet.lineage``, model.adapt's), None for others
+    lineage: Mapping[str, Any] | None = None
 
     @abc.abstractmethod
     def run_network(self, left: np.ndarray, right: np.ndarray) -> StereoMaps[np.ndarray]:

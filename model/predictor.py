@@ -125,6 +125,8 @@ class Predictor(PairPipeline):
         self.max_disparity = max_disparity
         self.activation: Activation = activation
         self.checkpoint_meta: dict[str, object] = dict(meta)
+        lineage = meta.get("lineage")
+        self.lineage = lineage if isinstance(lineage, dict) else None
         if ck is not None:
             load_into(model, ck.state_dict)
             self.weights_id = ck.weights_id

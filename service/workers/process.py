@@ -28,10 +28,10 @@ import signal
 import sys
 import time
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -49,6 +49,7 @@ from service.workers.messages import (
     Ready,
     RunBatch,
     Stop,
+    WeightsLineage,
 )
 from service.workers.shm import BatchLayout, SlotAttacher, image_view, map_view
 from service.workers.spec import DEFAULT_PREDICTOR, EXIT_FATAL, WorkerSpec, thread_environment
@@ -109,6 +110,11 @@ class BatchPredictor(Protocol):
 
     @property
     def precision_note(self) -> str | None: ...
+
+    @property
+    def lineage(self) -> Mapping[str, Any] | None:
+        """Adapted weights' ``cfnet.lineage`` entry (``model.adapt`` writes it); None for other weights."""
+        ...
 
     def predict_batch(self, lefts: Sequence[np.ndarray], rights: Sequence[np.ndarray]) -> Sequence[PairPrediction]: ...
 
@@ -287,6 +293,7 @@ def worker_main(spec: WorkerSpec, conn: Connection) -> None:
                 threads=spec.num_threads,
                 load_s=load_s,
                 gpu=GpuDevice.from_report(predictor.device_info()),
+                lineage=WeightsLineage.from_report(predictor.lineage),
             )
         )
     )

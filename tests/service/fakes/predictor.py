@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -43,6 +44,7 @@ class FakePredictor:
         self.activation = spec.activation
         self.precision = spec.precision
         self.precision_note: str | None = None
+        self.lineage: Mapping[str, Any] | None = None
         self.delay = float(os.environ.get("CFNET_FAKE_DELAY_S", "0.2"))
         self.log = os.environ.get("CFNET_FAKE_LOG")
 
