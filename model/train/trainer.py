@@ -38,7 +38,7 @@ import signal
 import sys
 import time
 from collections.abc import Iterator
-from dataclasses import asdict
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from types import FrameType
 from typing import Any
@@ -382,100 +382,144 @@ class Trainer:
 
     def fit(self, max_new_steps: int | None = None) -> dict[str, float]:
         """Train until ``total_steps`` (or ``max_new_steps`` more); returns the last log values."""
-        cfg = self.cfg
         end = self.total_steps if max_new_steps is None else min(self.total_steps, self.step + max_new_steps)
         if self.step >= end:
             logger.info("nothing to do: step %d >= %d", self.step, end)
             return {}
-        handlers = {}
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            with contextlib.suppress(ValueError):  # signals only install in the main thread
-                handlers[sig] = signal.signal(sig, self._on_signal)
-        batches = self._loader()
-        bar = tqdm(total=end, initial=self.step, desc=cfg.name, disable=not sys.stderr.isatty(), dynamic_ncols=True)
-        window: list[float] = []
         last: dict[str, float] = {}
-        t_log = time.monotonic()
-        steps_since_log = 0
-        try:
-            while self.step < end and self._stop_signal is None:
-                if (
-                    cfg.switch_to_mish_at is not None
-                    and self.activation == "relu"
-                    and self.step >= cfg.switch_to_mish_at
-                ):
-                    self.switch_to_mish()
-                t0 = time.monotonic()
-                batch = next(batches)
-                loss, terms = self.train_step(batch)
-                dt = time.monotonic() - t0
-                self.elapsed_s += dt
-                window.append(loss)
-                steps_since_log += 1
-                bar.update(1)
-                bar.set_postfix(loss=f"{loss:.3f}", lr=f"{self.lr_at(self.step - 1):.2e}")
-                last = {"step": float(self.step), "loss": loss}
-                if self.step % cfg.log_every == 0 or self.step == end:
-                    now = time.monotonic()
-                    rate = steps_since_log / max(now - t_log, 1e-9)
-                    record = {
-                        "step": self.step,
-                        "epoch": round(self.epoch_at(self.step), 4),
-                        "loss": float(np.mean(window)),
-                        "terms": terms,
-                        "lr": self.lr_at(self.step - 1),
-                        "steps_per_s": rate,
-                        "activation": self.activation,
-                        "elapsed_s": round(self.elapsed_s, 1),
-                        **self._log_extras(),
-                    }
-                    self._log(record)
-                    logger.info(
-                        "step %d/%d loss %.4f (mean of %d) lr %.2e %.3f steps/s %s",
-                        self.step,
-                        end,
-                        record["loss"],
-                        len(window),
-                        record["lr"],
-                        rate,
-                        self.activation,
-                    )
-                    window, t_log, steps_since_log = [], now, 0
-                if self.val_set is not None and (self.step % cfg.val_every == 0 or self.step == end):
-                    val = validate(self.net, self.val_set, self.device, cfg.val_max_pairs, cfg.max_disparity)
-                    self._log({"step": self.step, "val": val})
-                    logger.info(
-                        "step %d validation: EPE %.3f px, bad1 %.2f %%, bad3 %.2f %%, D1 %.2f %%, locking %.3f",
-                        self.step,
-                        val["epe"],
-                        val["bad1"],
-                        val["bad3"],
-                        val["d1"],
-                        val["locking"],
-                    )
-                    last.update({f"val_{k}": v for k, v in val.items()})
-                if self.monitor_set is not None and (self.step % cfg.monitor_every == 0 or self.step == end):
-                    mon = validate(self.net, self.monitor_set, self.device, len(self.monitor_set), cfg.max_disparity)
-                    self._log({"step": self.step, "monitor": mon, "monitor_set": self.monitor_set.name})
-                    logger.info(
-                        "step %d monitor %s: EPE %.3f px, bad1 %.2f %%, bad3 %.2f %%, locking %.3f",
-                        self.step,
-                        self.monitor_set.name,
-                        mon["epe"],
-                        mon["bad1"],
-                        mon["bad3"],
-                        mon["locking"],
-                    )
-                due_time = time.monotonic() - self._last_ckpt_time >= cfg.checkpoint_minutes * 60
-                due_step = cfg.checkpoint_every is not None and self.step % cfg.checkpoint_every == 0
-                if due_time or due_step:
-                    self.save()
-        finally:
-            bar.close()
-            del batches
-            for sig, h in handlers.items():
-                signal.signal(sig, h)
+        with self._signals_caught():
+            batches = self._loader()
+            quiet = not sys.stderr.isatty()
+            bar = tqdm(total=end, initial=self.step, desc=self.cfg.name, disable=quiet, dynamic_ncols=True)
+            window = _LogWindow()
+            try:
+                while self.step < end and self._stop_signal is None:
+                    self._maybe_switch_activation()
+                    loss, terms = self._timed_step(batches)
+                    window.losses.append(loss)
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{loss:.3f}", lr=f"{self.lr_at(self.step - 1):.2e}")
+                    last = {"step": float(self.step), "loss": loss}
+                    last.update(self._after_step(window, terms, end))
+                    if window.closed:
+                        window = _LogWindow()
+            finally:
+                bar.close()
+                del batches
         self.save()
         if self._stop_signal is not None:
             logger.warning("stopped by signal %d at step %d", self._stop_signal, self.step)
         return last
+
+    @contextlib.contextmanager
+    def _signals_caught(self) -> Iterator[None]:
+        """SIGTERM and SIGINT finish the current step and checkpoint instead of killing the run."""
+        handlers = {}
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            with contextlib.suppress(ValueError):  # signals only install in the main thread
+                handlers[sig] = signal.signal(sig, self._on_signal)
+        try:
+            yield
+        finally:
+            for sig, h in handlers.items():
+                signal.signal(sig, h)
+
+    def _maybe_switch_activation(self) -> None:
+        at = self.cfg.switch_to_mish_at
+        if at is not None and self.activation == "relu" and self.step >= at:
+            self.switch_to_mish()
+
+    def _timed_step(self, batches: Iterator[dict[str, torch.Tensor]]) -> tuple[float, list[float]]:
+        """One optimiser step on the next batch; its wall time (data wait included) counts as run time."""
+        t0 = time.monotonic()
+        loss, terms = self.train_step(next(batches))
+        self.elapsed_s += time.monotonic() - t0
+        return loss, terms
+
+    def _after_step(self, window: _LogWindow, terms: list[float], end: int) -> dict[str, float]:
+        """What is due after a step: the log record, validation, the monitor, a checkpoint.
+
+        Returns the validation's figures (``val_*``) when it ran. Closes ``window`` when it logged.
+        """
+        cfg = self.cfg
+        out: dict[str, float] = {}
+        if self.step % cfg.log_every == 0 or self.step == end:
+            self._log_progress(window, terms, end)
+        if self.val_set is not None and (self.step % cfg.val_every == 0 or self.step == end):
+            out = {f"val_{k}": v for k, v in self._validate().items()}
+        if self.monitor_set is not None and (self.step % cfg.monitor_every == 0 or self.step == end):
+            self._monitor()
+        due_time = time.monotonic() - self._last_ckpt_time >= cfg.checkpoint_minutes * 60
+        due_step = cfg.checkpoint_every is not None and self.step % cfg.checkpoint_every == 0
+        if due_time or due_step:
+            self.save()
+        return out
+
+    def _log_progress(self, window: _LogWindow, terms: list[float], end: int) -> None:
+        """The periodic record: the mean loss since the last one, the last step's terms, the rate."""
+        rate = window.close()
+        record = {
+            "step": self.step,
+            "epoch": round(self.epoch_at(self.step), 4),
+            "loss": float(np.mean(window.losses)),
+            "terms": terms,
+            "lr": self.lr_at(self.step - 1),
+            "steps_per_s": rate,
+            "activation": self.activation,
+            "elapsed_s": round(self.elapsed_s, 1),
+            **self._log_extras(),
+        }
+        self._log(record)
+        logger.info(
+            "step %d/%d loss %.4f (mean of %d) lr %.2e %.3f steps/s %s",
+            self.step,
+            end,
+            record["loss"],
+            len(window.losses),
+            record["lr"],
+            rate,
+            self.activation,
+        )
+
+    def _validate(self) -> dict[str, float]:
+        assert self.val_set is not None
+        val = validate(self.net, self.val_set, self.device, self.cfg.val_max_pairs, self.cfg.max_disparity)
+        self._log({"step": self.step, "val": val})
+        logger.info(
+            "step %d validation: EPE %.3f px, bad1 %.2f %%, bad3 %.2f %%, D1 %.2f %%, locking %.3f",
+            self.step,
+            val["epe"],
+            val["bad1"],
+            val["bad3"],
+            val["d1"],
+            val["locking"],
+        )
+        return val
+
+    def _monitor(self) -> None:
+        assert self.monitor_set is not None
+        mon = validate(self.net, self.monitor_set, self.device, len(self.monitor_set), self.cfg.max_disparity)
+        self._log({"step": self.step, "monitor": mon, "monitor_set": self.monitor_set.name})
+        logger.info(
+            "step %d monitor %s: EPE %.3f px, bad1 %.2f %%, bad3 %.2f %%, locking %.3f",
+            self.step,
+            self.monitor_set.name,
+            mon["epe"],
+            mon["bad1"],
+            mon["bad3"],
+            mon["locking"],
+        )
+
+
+@dataclass
+class _LogWindow:
+    """The steps' losses since the last log record, and when the window opened (for the rate)."""
+
+    losses: list[float] = field(default_factory=list)
+    opened: float = field(default_factory=time.monotonic)
+    closed: bool = False
+
+    def close(self) -> float:
+        """Mark the window logged; returns its steps per second."""
+        self.closed = True
+        return len(self.losses) / max(time.monotonic() - self.opened, 1e-9)
