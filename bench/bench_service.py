@@ -52,17 +52,50 @@ class _Zero:
     uncertainty: np.ndarray
 
 
+class _Done:
+    """A batch of zeros, ready at once (the worker's PendingBatch)."""
+
+    def __init__(self, maps: list[_Zero]) -> None:
+        self.maps = maps
+        self.prep_s = 0.0
+        self.forward_s: float | None = 0.0
+
+    def ready(self) -> bool:
+        return True
+
+    def result(self) -> list[_Zero]:
+        return self.maps
+
+
 class NullPredictor:
-    """Returns zeros at once: what is left of a batch's round trip is the transport."""
+    """Returns zeros at once: what is left of a batch's round trip is the transport.
+
+    It is the worker's ``BatchPredictor`` (service/workers/process.py), so the engine and workers run
+    unchanged around it.
+    """
 
     weights_id = "null"
     random_weights = True
+    max_disparity = 192
+    activation: str | None = None
+    precision = "fp32"
+    precision_note: str | None = None
+    lineage = None
 
     def __init__(self, device: str) -> None:
         self.device = device
 
     def predict_batch(self, lefts: Sequence[np.ndarray], rights: Sequence[np.ndarray]) -> list[_Zero]:
         return [_Zero(np.zeros(x.shape[:2], np.float32), np.zeros(x.shape[:2], np.float32)) for x in lefts]
+
+    def submit(self, lefts: Sequence[np.ndarray], rights: Sequence[np.ndarray]) -> _Done:
+        return _Done(self.predict_batch(lefts, rights))
+
+    def device_info(self) -> None:
+        return None
+
+    def memory_stats(self) -> None:
+        return None
 
 
 def build_predictor(spec: Any) -> NullPredictor:
