@@ -45,6 +45,7 @@ test: .venv/.installed  ## the whole test suite, as CI runs it
 
 lint: .venv/.installed  ## ruff, the lock files, the committed gRPC stubs against proto/, the import contracts, the picture
 	$(PY) -m ruff check model service cfnet_geometry cfnet_recordings tests bench deploy tools requirements
+	$(PY) -m ruff format --check model service cfnet_geometry cfnet_recordings tests bench deploy tools requirements
 	$(PY) requirements/check_lock.py check
 	$(PY) -m service.wire.proto_gen --check
 	$(dir $(PY))lint-imports

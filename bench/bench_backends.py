@@ -45,8 +45,11 @@ def _predictor(variant: str, args: argparse.Namespace):  # type: ignore[no-untyp
 
         return Predictor(
             PredictorConfig(
-                max_disparity=args.max_disparity, activation=args.activation, precision=precision,  # type: ignore[arg-type]
-                checkpoint=None if args.random else args.checkpoint, allow_random_weights=args.random,
+                max_disparity=args.max_disparity,
+                activation=args.activation,
+                precision=precision,  # type: ignore[arg-type]
+                checkpoint=None if args.random else args.checkpoint,
+                allow_random_weights=args.random,
                 num_threads=args.threads,
             )
         )
@@ -87,8 +90,11 @@ def _child(variant: str, args: argparse.Namespace) -> dict:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--backends", default="torch,onnxruntime,openvino,openvino-bf16",
-                    help=f"comma-separated, of {', '.join(VARIANTS)}")
+    ap.add_argument(
+        "--backends",
+        default="torch,onnxruntime,openvino,openvino-bf16",
+        help=f"comma-separated, of {', '.join(VARIANTS)}",
+    )
     ap.add_argument("--sizes", default="256x512,384x1248")
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
@@ -117,14 +123,29 @@ def main() -> int:
         subprocess.run(cmd, check=True, cwd=REPO, env=env, stdout=subprocess.DEVNULL)
         print(f"exported {args.onnx} in {time.perf_counter() - t:.0f} s", file=sys.stderr)
     results = []
-    passthrough = ["--sizes", args.sizes, "--runs", str(args.runs), "--threads", str(args.threads), "--onnx", args.onnx,
-                   "--checkpoint", args.checkpoint]
+    passthrough = [
+        "--sizes",
+        args.sizes,
+        "--runs",
+        str(args.runs),
+        "--threads",
+        str(args.threads),
+        "--onnx",
+        args.onnx,
+        "--checkpoint",
+        args.checkpoint,
+    ]
     passthrough += ["--random"] if args.random else []
     passthrough += ["--max-disparity", str(args.max_disparity)] if args.max_disparity else []
     passthrough += ["--activation", args.activation] if args.activation else []
     for variant in args.backends.split(","):
-        out = subprocess.run([sys.executable, __file__, "--child", variant, *passthrough], cwd=REPO, env=env,
-                             capture_output=True, text=True)
+        out = subprocess.run(
+            [sys.executable, __file__, "--child", variant, *passthrough],
+            cwd=REPO,
+            env=env,
+            capture_output=True,
+            text=True,
+        )
         if out.returncode != 0:
             print(f"{variant}: failed\n{out.stderr[-2000:]}", file=sys.stderr)
             continue
@@ -145,8 +166,10 @@ def main() -> int:
     names = [line.split(":", 1)[1].strip() for line in flags.splitlines() if line.startswith("model name")]
     cpu = names[0] if names else cpu
     cpu += " (" + ", ".join(f for f in ("amx_bf16", "avx512_bf16", "avx512f", "avx2") if f" {f}" in flags) + ")"
-    print(f"\nCPU: {cpu}, {args.threads} threads; weights: {'random' if args.random else Path(args.checkpoint).name}; "
-          f"median of {args.runs} after a warm-up\n")
+    print(
+        f"\nCPU: {cpu}, {args.threads} threads; weights: {'random' if args.random else Path(args.checkpoint).name}; "
+        f"median of {args.runs} after a warm-up\n"
+    )
     print("| backend | " + " | ".join(sizes) + " | peak RSS | motorcycle: EPE vs torch | EPE vs GT |")
     print("|---|" + "---|" * len(sizes) + "---|---|---|")
     for r in results:

@@ -58,9 +58,22 @@ def speed(args: argparse.Namespace) -> dict[str, dict[str, float]]:
         table[size] = {}
         for name, flags in variants.items():
             cmd = [
-                sys.executable, str(REPO / "bench" / "bench_model.py"), "--sizes", size, "--runs", str(args.runs),
-                "--threads", str(args.threads), "--weights", args.weights, "--max-disparity", str(args.max_disparity),
-                "--activation", args.activation, "--json", *flags,
+                sys.executable,
+                str(REPO / "bench" / "bench_model.py"),
+                "--sizes",
+                size,
+                "--runs",
+                str(args.runs),
+                "--threads",
+                str(args.threads),
+                "--weights",
+                args.weights,
+                "--max-disparity",
+                str(args.max_disparity),
+                "--activation",
+                args.activation,
+                "--json",
+                *flags,
             ]
             out = subprocess.run(cmd, capture_output=True, text=True, check=True, cwd=REPO)
             row = json.loads(out.stdout.strip().splitlines()[-1])[0]
@@ -107,10 +120,16 @@ def accuracy(args: argparse.Namespace) -> list[dict[str, object]]:
     for name, d in maps.items():
         m = error_counts(d, s.disparity, valid).metrics()
         delta = np.abs(d - maps["fast fp32"])
-        rows.append({
-            "data": f"motorcycle, weights {ck.weights_id}", "variant": name, "epe": m["epe"], "bad3": m["bad3"],
-            "mean_abs_delta": float(delta.mean()), "frac_over_1px": float((delta > 1).mean()),
-        })
+        rows.append(
+            {
+                "data": f"motorcycle, weights {ck.weights_id}",
+                "variant": name,
+                "epe": m["epe"],
+                "bad3": m["bad3"],
+                "mean_abs_delta": float(delta.mean()),
+                "frac_over_1px": float((delta > 1).mean()),
+            }
+        )
 
     sys.path.insert(0, str(SHARED))
     from check_fixture import fill_model
@@ -123,10 +142,16 @@ def accuracy(args: argparse.Namespace) -> list[dict[str, object]]:
     fmaps = variants(fnet, torch.from_numpy(fx[key]), torch.from_numpy(fx[key.replace("__left", "__right")]))
     for name, d in fmaps.items():
         delta = np.abs(d - fmaps["fast fp32"])
-        rows.append({
-            "data": f"fixture {key.split('__')[0]}, fixture weights", "variant": name, "epe": None, "bad3": None,
-            "mean_abs_delta": float(delta.mean()), "frac_over_1px": float((delta > 1).mean()),
-        })
+        rows.append(
+            {
+                "data": f"fixture {key.split('__')[0]}, fixture weights",
+                "variant": name,
+                "epe": None,
+                "bad3": None,
+                "mean_abs_delta": float(delta.mean()),
+                "frac_over_1px": float((delta > 1).mean()),
+            }
+        )
     return rows
 
 
@@ -144,8 +169,10 @@ def main() -> None:
     ap.add_argument("--skip-speed", action="store_true")
     args = ap.parse_args()
     t0 = time.time()
-    print(f"CPU: {cpu_name()}, {args.threads} threads; weights {args.weights}, max disparity {args.max_disparity}, "
-          f"{args.activation}; {time.strftime('%Y-%m-%d')}")
+    print(
+        f"CPU: {cpu_name()}, {args.threads} threads; weights {args.weights}, max disparity {args.max_disparity}, "
+        f"{args.activation}; {time.strftime('%Y-%m-%d')}"
+    )
     if not args.skip_speed:
         table = speed(args)
         names = list(next(iter(table.values())))
@@ -165,8 +192,10 @@ def main() -> None:
         for r in accuracy(args):
             epe = "" if r["epe"] is None else f"{r['epe']:.3f}"
             bad = "" if r["bad3"] is None else f"{r['bad3']:.2f}"
-            print(f"| {r['data']} | {r['variant']} | {epe} | {bad} | {r['mean_abs_delta']:.3f} | "
-                  f"{100 * float(r['frac_over_1px']):.2f} % |")  # type: ignore[arg-type]
+            print(
+                f"| {r['data']} | {r['variant']} | {epe} | {bad} | {r['mean_abs_delta']:.3f} | "
+                f"{100 * float(r['frac_over_1px']):.2f} % |"
+            )  # type: ignore[arg-type]
     print(f"\n({time.time() - t0:.0f} s)")
 
 

@@ -117,11 +117,13 @@ def main() -> None:
     ap.add_argument("--activation", default="mish", choices=["mish", "relu"])
     ap.add_argument("--max-disparity", type=int, default=256)
     ap.add_argument(
-        "--reference", action="store_true",
+        "--reference",
+        action="store_true",
         help="run the reference op sequence (optimize=False: what the authors' code computes) instead of the fast path",
     )
     ap.add_argument(
-        "--weights", default="random",
+        "--weights",
+        default="random",
         help="random (default), fixture (the public fixture's weights), or a checkpoint path (its max disparity "
         "and activation are used)",
     )
@@ -134,28 +136,32 @@ def main() -> None:
         return
     rows = []
     for size in args.sizes.split(","):
-        cmd = [
-            sys.executable,
-            __file__,
-            "--child",
-            size,
-            "--runs",
-            str(args.runs),
-            "--threads",
-            str(args.threads),
-            "--batch",
-            str(args.batch),
-            "--device",
-            args.device,
-            "--precision",
-            args.precision,
-            "--activation",
-            args.activation,
-            "--max-disparity",
-            str(args.max_disparity),
-            "--weights",
-            args.weights,
-        ] + (["--reference"] if args.reference else []) + (["--compile"] if args.compile else [])
+        cmd = (
+            [
+                sys.executable,
+                __file__,
+                "--child",
+                size,
+                "--runs",
+                str(args.runs),
+                "--threads",
+                str(args.threads),
+                "--batch",
+                str(args.batch),
+                "--device",
+                args.device,
+                "--precision",
+                args.precision,
+                "--activation",
+                args.activation,
+                "--max-disparity",
+                str(args.max_disparity),
+                "--weights",
+                args.weights,
+            ]
+            + (["--reference"] if args.reference else [])
+            + (["--compile"] if args.compile else [])
+        )
         env = {**os.environ, "OMP_NUM_THREADS": str(args.threads)}
         res = subprocess.run(cmd, capture_output=True, text=True, check=True, env=env)
         rows.append(json.loads(res.stdout.strip().splitlines()[-1]))

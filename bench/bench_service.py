@@ -151,8 +151,13 @@ def predictor_baseline(args: argparse.Namespace) -> dict[str, float]:
 
     p = Predictor(
         PredictorConfig(
-            max_disparity=args.max_disparity, allow_random_weights=True, seed=0, num_threads=args.threads,
-            device=args.device, precision=args.precision, cuda_graphs=args.cuda_graphs,
+            max_disparity=args.max_disparity,
+            allow_random_weights=True,
+            seed=0,
+            num_threads=args.threads,
+            device=args.device,
+            precision=args.precision,
+            cuda_graphs=args.cuda_graphs,
         )
     )
     left, right = random_pair(args.height, args.width, seed=0)

@@ -89,9 +89,14 @@ def main() -> int:
     ap.add_argument("--runs", type=int, default=10)
     args = ap.parse_args()
     sizes = parse_shapes(args.sizes)
-    torch_p = {prec: Predictor(PredictorConfig(checkpoint=args.checkpoint, max_disparity=None, activation=None,
-                                               device="cuda", precision=prec))  # type: ignore[arg-type]
-               for prec in ("fp32", "bf16")}
+    torch_p = {
+        prec: Predictor(
+            PredictorConfig(
+                checkpoint=args.checkpoint, max_disparity=None, activation=None, device="cuda", precision=prec
+            )
+        )  # type: ignore[arg-type]
+        for prec in ("fp32", "bf16")
+    }
     engines = {name: Engine(plan, sizes) for name, plan in (p.split("=", 1) for p in args.plan)}
     from skimage.data import stereo_motorcycle
 
@@ -103,11 +108,12 @@ def main() -> int:
     h0, w0 = ml.shape[:2]
 
     def crop(d: torch.Tensor) -> np.ndarray:
-        return d[0, pad.top:, : d.shape[-1] - pad.right].float().cpu().numpy()
+        return d[0, pad.top :, : d.shape[-1] - pad.right].float().cpu().numpy()
 
     rows = []
     ref = None
     for prec, p in torch_p.items():
+
         def fwd(left: torch.Tensor, right: torch.Tensor, p: Predictor = p, prec: str = prec) -> torch.Tensor:
             with torch.inference_mode(), torch.autocast("cuda", torch.bfloat16, enabled=prec == "bf16"):
                 return p.model.infer(left, right).disparity
@@ -131,8 +137,11 @@ def main() -> int:
     print("|---|" + "---|" * len(sizes[:2]) + "---|---|")
     for name, times, disp in rows:
         vs_ref = np.abs(disp - ref).mean() if ref is not None else float("nan")
-        print(f"| {name} | " + " | ".join(f"{1000 * t:.1f} ms" for t in times)
-              + f" | {vs_ref:.4f} px | {error_counts(disp, gt).metrics()['epe']:.3f} px |")
+        print(
+            f"| {name} | "
+            + " | ".join(f"{1000 * t:.1f} ms" for t in times)
+            + f" | {vs_ref:.4f} px | {error_counts(disp, gt).metrics()['epe']:.3f} px |"
+        )
     return 0
 
 

@@ -291,9 +291,7 @@ class _Pairing:
                 problem = exc.reason
                 self._warn(matched.stamp_ns, problem)
         self.counts.pairs += 1
-        return StereoPair(
-            matched.stamp_ns, matched.right_stamp_ns, matched.left.frame_id, left, right, camera, problem
-        )
+        return StereoPair(matched.stamp_ns, matched.right_stamp_ns, matched.left.frame_id, left, right, camera, problem)
 
     def _warn(self, stamp_ns: int, problem: str) -> None:
         counts = self.counts

@@ -174,7 +174,12 @@ class ExportedPredictor(PairPipeline):
             self._run = self._openvino(path)
         logger.info(
             "%s backend: %s (weights %s, max disparity %d, %s, %s, %d threads)",
-            config.backend, path, self.weights_id, self.max_disparity, self.activation, config.precision,
+            config.backend,
+            path,
+            self.weights_id,
+            self.max_disparity,
+            self.activation,
+            config.precision,
             config.num_threads,
         )
 

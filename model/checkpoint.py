@@ -110,7 +110,10 @@ def load_checkpoint(path: str | os.PathLike[str], map_location: str | torch.devi
     else:
         sd = obj
     return LoadedCheckpoint(
-        state_dict=clean_state_dict(sd), weights_id=file_sha256(path)[:12], epoch=epoch, optimizer=optimizer,
+        state_dict=clean_state_dict(sd),
+        weights_id=file_sha256(path)[:12],
+        epoch=epoch,
+        optimizer=optimizer,
         extra=extra,
     )
 

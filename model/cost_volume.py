@@ -121,9 +121,7 @@ def disparity_samples(lo: torch.Tensor, hi: torch.Tensor, count: int) -> torch.T
     return torch.cat((torch.floor(lo), samples, torch.ceil(hi)), dim=1).long().to(lo.dtype)
 
 
-def warp_right(
-    left: torch.Tensor, right: torch.Tensor, samples: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
+def warp_right(left: torch.Tensor, right: torch.Tensor, samples: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Integer warp of the right features to each hypothesis (§5.5).
 
     left, right: B×C×H×W; samples: B×N×H×W integer-valued.
@@ -195,9 +193,9 @@ def gather_columns(features: torch.Tensor, source: torch.Tensor) -> torch.Tensor
     """
     B, C, H, W = features.shape
     N = source.shape[1]
-    rows = torch.arange(B, device=features.device).view(B, 1, 1, 1) * H + torch.arange(
-        H, device=features.device
-    ).view(1, 1, H, 1)  # B×1×H×1: index of the row (b, y)
+    rows = torch.arange(B, device=features.device).view(B, 1, 1, 1) * H + torch.arange(H, device=features.device).view(
+        1, 1, H, 1
+    )  # B×1×H×1: index of the row (b, y)
     flat_index = (rows * W + source.long()).reshape(-1)  # B·N·H·W
     table = features.permute(0, 2, 3, 1).reshape(B * H * W, C)
     return table.index_select(0, flat_index).reshape(B, N, H, W, C).permute(0, 4, 1, 2, 3)

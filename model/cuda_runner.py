@@ -270,9 +270,7 @@ class BatchRunner:
         self.stats.slots_allocated += 1
         return slot
 
-    def submit(
-        self, pairs: Sequence[tuple[np.ndarray, np.ndarray]], make: Callable[..., Any]
-    ) -> PendingBatch:
+    def submit(self, pairs: Sequence[tuple[np.ndarray, np.ndarray]], make: Callable[..., Any]) -> PendingBatch:
         """Enqueue one batch; on CUDA it returns before the forward runs.
 
         ``pairs``: (left, right) uint8 arrays b_i×H_i×W_i×C (C = 1 or 3, left and right of a pair

@@ -106,13 +106,30 @@ class FusedConv(nn.Module):
             x = x.to(self.weight.dtype, memory_format=_CL3D if self.dims == 3 else torch.channels_last)
             if self.transposed:
                 return torch.ops.mkldnn._convolution_transpose_pointwise(
-                    x, self.weight, self.bias, self.padding, self.output_padding, self.stride, self.dilation,
-                    self.groups, self.post_op, [], "",
+                    x,
+                    self.weight,
+                    self.bias,
+                    self.padding,
+                    self.output_padding,
+                    self.stride,
+                    self.dilation,
+                    self.groups,
+                    self.post_op,
+                    [],
+                    "",
                 )
             if self.dims == 3 or self.post_op != "none":
                 return torch.ops.mkldnn._convolution_pointwise(
-                    x, self.weight, self.bias, self.padding, self.stride, self.dilation, self.groups,
-                    self.post_op, [], "",
+                    x,
+                    self.weight,
+                    self.bias,
+                    self.padding,
+                    self.stride,
+                    self.dilation,
+                    self.groups,
+                    self.post_op,
+                    [],
+                    "",
                 )
             return F.conv2d(x, self.weight, self.bias, self.stride, self.padding, self.dilation, self.groups)
         if x.dtype != self.weight.dtype:

@@ -22,8 +22,12 @@ class FeatureExtraction(nn.Module):
         super().__init__()
         a = activation
         self.firstconv = nn.Sequential(
-            convbn(3, 32, 3, 2, 1), make_act(a), convbn(32, 32, 3, 1, 1), make_act(a),
-            convbn(32, 32, 3, 1, 1), make_act(a),
+            convbn(3, 32, 3, 2, 1),
+            make_act(a),
+            convbn(32, 32, 3, 1, 1),
+            make_act(a),
+            convbn(32, 32, 3, 1, 1),
+            make_act(a),
         )
         self.layer2 = nn.Sequential(BasicBlock(32, 64, 1, a))
         self.layer3 = nn.Sequential(BasicBlock(64, 128, 2, a))

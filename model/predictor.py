@@ -159,7 +159,10 @@ class Predictor(PairPipeline):
         elif config.cuda_graphs:
             logger.warning("cuda_graphs has no effect on %s: CUDA graphs exist on CUDA devices only", self.device)
         logger.info(
-            "CFNet runs on %s in %s%s%s", self.device, self.precision, " (fast path)" if config.optimize else "",
+            "CFNet runs on %s in %s%s%s",
+            self.device,
+            self.precision,
+            " (fast path)" if config.optimize else "",
             " with CUDA graphs" if self.runner is not None and self.runner.graphs else "",
         )
 

@@ -120,8 +120,11 @@ class NvmlCollector:
             self._nvml.nvmlInit()
         except Exception as exc:  # ImportError, or NVMLError_LibraryNotFound / DriverNotLoaded
             self._unavailable = f"{type(exc).__name__}: {exc}"
-            logger.warning("GPU metrics are off: NVML cannot be read (%s); install the [gpu] extra "
-                           "(nvidia-ml-py) and run with the NVIDIA driver's libnvidia-ml", self._unavailable)
+            logger.warning(
+                "GPU metrics are off: NVML cannot be read (%s); install the [gpu] extra "
+                "(nvidia-ml-py) and run with the NVIDIA driver's libnvidia-ml",
+                self._unavailable,
+            )
             return None
         self._ready = True
         return self._nvml

@@ -141,8 +141,11 @@ class Settings(BaseSettings):
         600.0, gt=0, description="longest a worker may take to load and warm up before it is restarted"
     )
     batches_per_worker: int = Field(
-        1, ge=1, le=8, description="batches handed to one worker at a time (>1 overlaps IPC with compute, and "
-        "on CUDA the next batch's upload with the current forward)"
+        1,
+        ge=1,
+        le=8,
+        description="batches handed to one worker at a time (>1 overlaps IPC with compute, and "
+        "on CUDA the next batch's upload with the current forward)",
     )
     shutdown_delay_s: float = Field(
         3.0,

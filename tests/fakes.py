@@ -57,8 +57,22 @@ class OnnxExports:
     def _make_random64(self, out: Path) -> Path:
         from model.export.__main__ import main
 
-        code = main(["onnx", "--allow-random-weights", "--seed", "0", "--max-disparity", "64", "--activation", "mish",
-                     "--max-batch", "8", "--out", str(out)])
+        code = main(
+            [
+                "onnx",
+                "--allow-random-weights",
+                "--seed",
+                "0",
+                "--max-disparity",
+                "64",
+                "--activation",
+                "mish",
+                "--max-batch",
+                "8",
+                "--out",
+                str(out),
+            ]
+        )
         assert code == 0 and out.is_file()
         return out
 
@@ -71,13 +85,19 @@ class OnnxExports:
 
         net = CFNet()
         digest = fill_model(net)
-        export_onnx(net.eval(), out, OnnxExportConfig(with_stages=True, max_side=1024, max_batch=8),
-                    weights_id=f"fixture-{digest[:12]}")
+        export_onnx(
+            net.eval(),
+            out,
+            OnnxExportConfig(with_stages=True, max_side=1024, max_batch=8),
+            weights_id=f"fixture-{digest[:12]}",
+        )
         return out
 
     def _make_shipped(self, out: Path) -> Path:
         from model.export.__main__ import main
 
-        assert main(["onnx", "--checkpoint", str(SHIPPED), "--max-side", "1024", "--max-batch", "8",
-                     "--out", str(out)]) == 0
+        assert (
+            main(["onnx", "--checkpoint", str(SHIPPED), "--max-side", "1024", "--max-batch", "8", "--out", str(out)])
+            == 0
+        )
         return out

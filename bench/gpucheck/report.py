@@ -70,9 +70,12 @@ def render(results: dict[str, Any]) -> str:
 
     acc = s.get("accuracy", {})
     if acc.get("rows"):
-        lines += [f"## Accuracy: {acc.get('weights')} on the {acc.get('pair')} pair", "",
-                  "| variant | EPE px | bad 3 % | mean abs vs fp32 px | share > 1 px vs fp32 |",
-                  "|---|---|---|---|---|"]
+        lines += [
+            f"## Accuracy: {acc.get('weights')} on the {acc.get('pair')} pair",
+            "",
+            "| variant | EPE px | bad 3 % | mean abs vs fp32 px | share > 1 px vs fp32 |",
+            "|---|---|---|---|---|",
+        ]
         for r in acc["rows"]:
             if r.get("status") != "ok":
                 lines.append(f"| {r.get('variant')} | {r.get('status')}: {r.get('reason', '')} | | | |")

@@ -71,9 +71,7 @@ class StereoDataset(Dataset[StereoSample]):
 class FileListDataset(StereoDataset):
     """Pairs given as explicit (left, right, disparity-or-None) paths."""
 
-    def __init__(
-        self, entries: Sequence[Entry], name: str, root: Path | None = None, half_res: bool = False
-    ) -> None:
+    def __init__(self, entries: Sequence[Entry], name: str, root: Path | None = None, half_res: bool = False) -> None:
         if not entries:
             raise ValueError(f"{name}: no stereo pairs found" + (f" under {root}" if root else ""))
         self.entries = list(entries)
@@ -86,11 +84,7 @@ class FileListDataset(StereoDataset):
 
     def __getitem__(self, index: int) -> StereoSample:
         left_p, right_p, disp_p = self.entries[index]
-        label = (
-            str(left_p.relative_to(self.root))
-            if self.root and left_p.is_relative_to(self.root)
-            else str(left_p)
-        )
+        label = str(left_p.relative_to(self.root)) if self.root and left_p.is_relative_to(self.root) else str(left_p)
         sample = StereoSample(
             left=read_image(left_p),
             right=read_image(right_p),
@@ -120,9 +114,7 @@ class SceneFlowDataset(FileListDataset):
         root = _require_dir(Path(root))
         frames_name = f"frames_{render_pass}"
         entries: list[Entry] = []
-        frame_dirs = (
-            [root / frames_name] if (root / frames_name).is_dir() else sorted(root.rglob(frames_name))
-        )
+        frame_dirs = [root / frames_name] if (root / frames_name).is_dir() else sorted(root.rglob(frames_name))
         for frames in frame_dirs:
             disp_root = frames.parent / "disparity"
             for left in sorted(frames.rglob("left/*.png")):
@@ -146,9 +138,7 @@ class KittiDataset(FileListDataset):
         occluded: use the occluded ("occ", all pixels) GT as the reference does, else the non-occluded.
     """
 
-    def __init__(
-        self, root: str | Path, year: int = 2015, split: str = "training", occluded: bool = True
-    ) -> None:
+    def __init__(self, root: str | Path, year: int = 2015, split: str = "training", occluded: bool = True) -> None:
         base = _require_dir(Path(root) / split)
         if year == 2015:
             left_dir, right_dir = base / "image_2", base / "image_3"
@@ -186,9 +176,7 @@ class MiddleburyDataset(FileListDataset):
                 continue
             disp = next((d for d in (scene / "disp0.pfm", scene / "disp0GT.pfm") if d.is_file()), None)
             entries.append((left, right, disp))
-        super().__init__(
-            entries, "middlebury" + ("/half" if half_resolution else ""), root_p, half_resolution
-        )
+        super().__init__(entries, "middlebury" + ("/half" if half_resolution else ""), root_p, half_resolution)
 
 
 class ETH3DDataset(FileListDataset):

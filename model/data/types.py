@@ -28,9 +28,7 @@ class StereoSample:
         if self.left.dtype != np.uint8 or self.right.dtype != np.uint8:
             raise ValueError(f"{self.name}: images must be uint8, got {self.left.dtype}/{self.right.dtype}")
         if self.left.ndim != 3 or self.left.shape[2] != 3 or self.left.shape != self.right.shape:
-            raise ValueError(
-                f"{self.name}: need equal (H, W, 3) images, got {self.left.shape}, {self.right.shape}"
-            )
+            raise ValueError(f"{self.name}: need equal (H, W, 3) images, got {self.left.shape}, {self.right.shape}")
         if self.disparity is not None and self.disparity.shape != self.left.shape[:2]:
             raise ValueError(
                 f"{self.name}: disparity shape {self.disparity.shape} != image shape {self.left.shape[:2]}"

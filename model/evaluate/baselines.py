@@ -76,4 +76,3 @@ class SGBMMatcher:
         valid = raw >= 0
         disp = fill_invalid_background(disp, valid) if self.fill else np.where(valid, disp, 0.0).astype(np.float32)
         return disp, None
-

@@ -48,7 +48,6 @@ def disparity_colors(disp: np.ndarray, max_disparity: float) -> np.ndarray:
     return np.ascontiguousarray(bgr[..., ::-1])
 
 
-
 def error_panel(left: np.ndarray, pred: np.ndarray, gt: np.ndarray, max_disparity: float) -> np.ndarray:
     """uint8 (3·H, W, 3) RGB: the left image, the disparity colours and the error colours, stacked."""
     return np.concatenate([left, disparity_colors(pred, max_disparity), error_colors(pred, gt)], axis=0)

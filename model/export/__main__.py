@@ -54,7 +54,10 @@ def _onnx(args: argparse.Namespace) -> int:
         )
     )
     config = OnnxExportConfig(
-        opset=args.opset, with_stages=args.with_stages, fixed_size=args.fixed_size, max_side=args.max_side,
+        opset=args.opset,
+        with_stages=args.with_stages,
+        fixed_size=args.fixed_size,
+        max_side=args.max_side,
         max_batch=args.max_batch,
     )
     meta = export_onnx(
@@ -118,8 +121,10 @@ def _tensorrt(args: argparse.Namespace) -> int:
     try:
         import tensorrt  # noqa: F401
     except ImportError:
-        logger.error("the tensorrt package is not installed (pip install tensorrt on a CUDA host); "
-                     "--print-trtexec prints the trtexec commands instead")
+        logger.error(
+            "the tensorrt package is not installed (pip install tensorrt on a CUDA host); "
+            "--print-trtexec prints the trtexec commands instead"
+        )
         return 2
     summary = build_engine(args.onnx, args.out, args.precision, profiles, args.workspace_gib)
     _out(json.dumps(summary, indent=1))
@@ -144,8 +149,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     o.add_argument("--max-side", type=int, default=2048, help="largest dynamic H or W (multiple of 32)")
     o.add_argument("--max-batch", type=int, default=64, help="largest dynamic batch")
     o.add_argument("--threads", type=int, default=None, help="torch / ONNX Runtime threads")
-    o.add_argument("--check", type=_size, default=None, metavar="HxW",
-                   help="afterwards run ONNX Runtime on a random pair of this size and compare with PyTorch")
+    o.add_argument(
+        "--check",
+        type=_size,
+        default=None,
+        metavar="HxW",
+        help="afterwards run ONNX Runtime on a random pair of this size and compare with PyTorch",
+    )
     o.set_defaults(run=_onnx)
 
     t = sub.add_parser("triton", help="a Triton model repository from an export")

@@ -53,9 +53,21 @@ FINAL_OUTPUTS = ("disparity", "uncertainty")
 STAGE_OUTPUTS = ("disparity_s3", "uncertainty_s3", "disparity_s4", "uncertainty_s4")
 #: Keys written into the ONNX ``metadata_props`` (all values are strings).
 META_KEYS = (
-    "cfnet.weights_id", "cfnet.random_weights", "cfnet.max_disparity", "cfnet.activation", "cfnet.opset",
-    "cfnet.inputs", "cfnet.outputs", "cfnet.input_multiple", "cfnet.min_side", "cfnet.max_side",
-    "cfnet.max_batch", "cfnet.fixed_size", "cfnet.normalization", "cfnet.padding", "cfnet.exporter",
+    "cfnet.weights_id",
+    "cfnet.random_weights",
+    "cfnet.max_disparity",
+    "cfnet.activation",
+    "cfnet.opset",
+    "cfnet.inputs",
+    "cfnet.outputs",
+    "cfnet.input_multiple",
+    "cfnet.min_side",
+    "cfnet.max_side",
+    "cfnet.max_batch",
+    "cfnet.fixed_size",
+    "cfnet.normalization",
+    "cfnet.padding",
+    "cfnet.exporter",
 )
 
 
@@ -208,8 +220,13 @@ def export_onnx(
     onnx.save_model(model, os.fspath(path))
     logger.info(
         "exported CFNet (%s, max disparity %d, %s) to %s in %.0f s: opset %d, %d nodes",
-        weights_id, net.config.max_disparity, net.config.activation, path, time.perf_counter() - t0,
-        config.opset, len(model.graph.node),
+        weights_id,
+        net.config.max_disparity,
+        net.config.activation,
+        path,
+        time.perf_counter() - t0,
+        config.opset,
+        len(model.graph.node),
     )
     return meta
 

@@ -63,9 +63,7 @@ def _quote(s: str) -> str:
     return '"' + s.replace("\\", "\\\\").replace('"', '\\"') + '"'
 
 
-def config_pbtxt(
-    config: TritonConfig, inputs: list[str], outputs: list[str], metadata: dict[str, str]
-) -> str:
+def config_pbtxt(config: TritonConfig, inputs: list[str], outputs: list[str], metadata: dict[str, str]) -> str:
     """The text of config.pbtxt (protobuf text format of Triton's ``inference.ModelConfig``).
 
     inputs: B×3×H×W float32 tensors; outputs: B×H×W float32 tensors. With max_batch_size > 0
@@ -78,13 +76,17 @@ def config_pbtxt(
         "input [",
     ]
     lines += [
-        "  { " + f"name: {_quote(n)} data_type: TYPE_FP32 format: FORMAT_NCHW dims: [ 3, -1, -1 ]" + " }"
+        "  { "
+        + f"name: {_quote(n)} data_type: TYPE_FP32 format: FORMAT_NCHW dims: [ 3, -1, -1 ]"
+        + " }"
         + ("," if i < len(inputs) - 1 else "")
         for i, n in enumerate(inputs)
     ]
     lines += ["]", "output ["]
     lines += [
-        "  { " + f"name: {_quote(n)} data_type: TYPE_FP32 dims: [ -1, -1 ]" + " }"
+        "  { "
+        + f"name: {_quote(n)} data_type: TYPE_FP32 dims: [ -1, -1 ]"
+        + " }"
         + ("," if i < len(outputs) - 1 else "")
         for i, n in enumerate(outputs)
     ]

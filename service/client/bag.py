@@ -73,9 +73,7 @@ class DisparityBagWriter:
             data=np.frombuffer(data.tobytes(), dtype=np.uint8),
         )
 
-    def write(
-        self, pair: StereoPair, result: StereoResult, focal_px: float | None, baseline_m: float | None
-    ) -> None:
+    def write(self, pair: StereoPair, result: StereoResult, focal_px: float | None, baseline_m: float | None) -> None:
         """The pair's DisparityImage and uncertainty Image, as the ROS 2 node publishes them:
         the disparity and its range minus the camera's ``cx_l - cx_r`` (0 when the camera is
         unknown). ``focal_px``/``baseline_m``: the ``f`` and ``T`` to write (None: NaN), the

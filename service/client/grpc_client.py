@@ -117,8 +117,6 @@ def _channel_setup(
     return tls, args + (tls.grpc_options() if tls is not None else [])
 
 
-
-
 def client_error(error: grpc.RpcError, tls: TlsConfig | None = None, target: str = "") -> StereoClientError:
     """:class:`StereoClientError` of a failed call (status, ``cfnet-error``, ``retry-after-s``);
     a :class:`~service.client.types.StereoTlsError` naming the cause when the TLS handshake

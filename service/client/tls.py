@@ -143,9 +143,7 @@ class TlsConfig:
                     f"{self.origin('key_file')} does not match {self.origin('cert_file')} "
                     f"(or cannot be loaded): {exc.reason or exc}"
                 ) from exc
-        return TlsConfig(
-            self.ca_file, self.cert_file, self.key_file, self.server_name, self.origins, ca, cert, key
-        )
+        return TlsConfig(self.ca_file, self.cert_file, self.key_file, self.server_name, self.origins, ca, cert, key)
 
     # ------------------------------------------------------------------ per transport
 

@@ -36,7 +36,6 @@ class WorkerInfo(BaseModel):
     )
 
 
-
 class BatchingInfo(BaseModel):
     max_batch_size: int
     max_wait_ms: float

@@ -116,4 +116,3 @@ class ResultMetadata(BaseModel):
             ),
             warning=RANDOM_WEIGHTS_WARNING if result.random_weights else None,
         )
-

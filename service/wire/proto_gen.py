@@ -105,9 +105,7 @@ def stale_files(repo: Path = REPO) -> list[str]:
             if p.is_file() and p.suffix in (".py", ".pyi")
         }
         differ = [
-            name
-            for name in sorted(fresh & committed)
-            if not filecmp.cmp(Path(tmp) / name, repo / name, shallow=False)
+            name for name in sorted(fresh & committed) if not filecmp.cmp(Path(tmp) / name, repo / name, shallow=False)
         ]
         return sorted(set(differ) | (fresh ^ committed))
 

@@ -149,8 +149,14 @@ def test_eval_contracts_agree(fixture_net: CFNet) -> None:
     assert torch.equal(ref[0][0], out.disparity)
     assert torch.equal(ref[1][0], out.disparity_s3)
     assert torch.equal(ref[2][0], out.disparity_s4)
-    for t in (out.disparity, out.uncertainty, out.disparity_s3, out.uncertainty_s3, out.disparity_s4,
-              out.uncertainty_s4):
+    for t in (
+        out.disparity,
+        out.uncertainty,
+        out.disparity_s3,
+        out.uncertainty_s3,
+        out.disparity_s4,
+        out.uncertainty_s4,
+    ):
         assert t.shape == (1, 64, 128) and t.dtype == torch.float32 and torch.isfinite(t).all()
     assert (out.uncertainty >= 0).all() and (out.uncertainty_s3 >= 0).all() and (out.uncertainty_s4 >= 0).all()
     # The final disparity lives on integer planes ≤ 127 at 1/2, i.e. ≤ 254 px; uncertainty varies.

@@ -278,7 +278,9 @@ def test_cuda_branches_give_the_plain_bits_in_stream_order(
 
 
 def test_a_failed_capture_runs_the_key_eagerly_and_says_why(
-    fake_cuda: Callable[..., BatchRunner], predictor: Predictor, monkeypatch: pytest.MonkeyPatch,
+    fake_cuda: Callable[..., BatchRunner],
+    predictor: Predictor,
+    monkeypatch: pytest.MonkeyPatch,
     caplog: pytest.LogCaptureFixture,
 ) -> None:
     from model import cuda_runner

@@ -100,8 +100,12 @@ def _disagreements(got: FixtureOutputs, ref: FixtureOutputs) -> tuple[list[str],
         for name, a, b in zip(OUTPUT_NAMES, outs, ref[case], strict=True):
             assert a.shape == b.shape, (case, name, a.shape, b.shape)
             d = np.abs(a.astype(np.float64) - b.astype(np.float64))
-            st = {"max_abs": float(d.max()), "mean_abs": float(d.mean()), "median_abs": float(np.median(d)),
-                  "frac_gt_0.5": float((d > 0.5).mean())}
+            st = {
+                "max_abs": float(d.max()),
+                "mean_abs": float(d.mean()),
+                "median_abs": float(np.median(d)),
+                "frac_gt_0.5": float((d > 0.5).mean()),
+            }
             table[case][name] = st
             failures += [f"{case}/{name}: {k}={st[k]:.4g} > {lim}" for k, lim in AGREEMENT[name].items() if st[k] > lim]
     return failures, table
@@ -254,14 +258,18 @@ def test_onnxruntime_agrees_with_pytorch_on_the_authors_fixture(
         log.info("ONNX Runtime vs the authors' outputs, %s: %s", case, authors_stats[case])
 
     # The fixture's tier, reported (docs/export.md has the numbers per CPU).
-    report = tools.check_against_fixture(fixture_net, _replay(shared_dir, got), str(shared_dir / "public_fixture.npz"),
-                                         fill=False)
+    report = tools.check_against_fixture(
+        fixture_net, _replay(shared_dir, got), str(shared_dir / "public_fixture.npz"), fill=False
+    )
     assert not any("shape" in f or "non-finite" in f for f in report["failures"]), report["failures"]
     if report["passed"]:
         log.info("ONNX Runtime reaches check_fixture's tolerant tier on this CPU (exact: %s)", report["exact"])
     else:
-        log.warning("ONNX Runtime misses check_fixture's tolerant tier on this CPU (float rounding flipped integer "
-                    "planes of the near-random fixture; reported, not asserted): %s", report["failures"])
+        log.warning(
+            "ONNX Runtime misses check_fixture's tolerant tier on this CPU (float rounding flipped integer "
+            "planes of the near-random fixture; reported, not asserted): %s",
+            report["failures"],
+        )
 
     assert not vs_torch, ("ONNX Runtime vs PyTorch on this machine", vs_torch)
     assert not vs_authors, ("ONNX Runtime vs the authors' outputs", vs_authors)
@@ -308,16 +316,35 @@ def test_motorcycle_shipped_weights_within_0_05_px_of_pytorch(
     got = runtime.predict(left, right)
     torch_out = {}
     for optimize in (False, True):  # the reference op order and the service's fast path
-        p = Predictor(PredictorConfig(checkpoint="weights/cfnet_synthetic.fp16.pt", max_disparity=None,
-                                      activation=None, num_threads=2, optimize=optimize))
+        p = Predictor(
+            PredictorConfig(
+                checkpoint="weights/cfnet_synthetic.fp16.pt",
+                max_disparity=None,
+                activation=None,
+                num_threads=2,
+                optimize=optimize,
+            )
+        )
         assert p.weights_id == runtime.weights_id
         torch_out[optimize] = p.predict(left, right).disparity
-    epe_gt = {name: error_counts(d, gt).metrics()["epe"] for name, d in
-              (("onnxruntime", got.disparity), ("torch reference", torch_out[False]), ("torch fast", torch_out[True]))}
+    epe_gt = {
+        name: error_counts(d, gt).metrics()["epe"]
+        for name, d in (
+            ("onnxruntime", got.disparity),
+            ("torch reference", torch_out[False]),
+            ("torch fast", torch_out[True]),
+        )
+    }
     for optimize, ref in torch_out.items():
         diff = np.abs(got.disparity - ref)
-        log.info("motorcycle, ONNX Runtime vs torch (%s): EPE %.4f px, max %.3f px, %.3f %% > 0.05 px; EPE vs GT %s",
-                 "fast" if optimize else "reference", diff.mean(), diff.max(), 100 * (diff > 0.05).mean(), epe_gt)
+        log.info(
+            "motorcycle, ONNX Runtime vs torch (%s): EPE %.4f px, max %.3f px, %.3f %% > 0.05 px; EPE vs GT %s",
+            "fast" if optimize else "reference",
+            diff.mean(),
+            diff.max(),
+            100 * (diff > 0.05).mean(),
+            epe_gt,
+        )
         assert diff.mean() < 0.05, (optimize, diff.mean())
         # Trained weights have peaked distributions: a rounding flip stays local (round one's weights on
         # the AMX Xeon: 0.16 % of pixels > 0.05 px; round two's on the AMD EPYC: none, max 0.001 px).
@@ -429,8 +456,10 @@ def test_a_file_without_cfnet_metadata_is_refused(tmp_path: Path) -> None:
     x = helper.make_tensor_value_info("left", TensorProto.FLOAT, [1, 3, 64, 64])
     y = helper.make_tensor_value_info("disparity", TensorProto.FLOAT, [1, 3, 64, 64])
     path = tmp_path / "other.onnx"
-    onnx.save_model(helper.make_model(helper.make_graph([helper.make_node("Identity", ["left"], ["disparity"])],
-                                                         "g", [x], [y])), str(path))
+    onnx.save_model(
+        helper.make_model(helper.make_graph([helper.make_node("Identity", ["left"], ["disparity"])], "g", [x], [y])),
+        str(path),
+    )
     with pytest.raises(ModelFileError, match="lacks CFNet metadata"):
         ExportedPredictor(RuntimeConfig("onnxruntime", str(path)))
     path.write_bytes(b"not onnx")
@@ -450,8 +479,24 @@ def test_triton_repository_parses_with_tritons_model_config(onnx_exports: OnnxEx
 
     model_config_pb2 = pytest.importorskip("tritonclient.grpc.model_config_pb2")
     onnx_path = onnx_exports.path("random64")
-    assert main(["triton", "--onnx", str(onnx_path), "--repo", str(tmp_path), "--max-batch-size", "4",
-                 "--preferred-batch-size", "2", "--preferred-batch-size", "4"]) == 0
+    assert (
+        main(
+            [
+                "triton",
+                "--onnx",
+                str(onnx_path),
+                "--repo",
+                str(tmp_path),
+                "--max-batch-size",
+                "4",
+                "--preferred-batch-size",
+                "2",
+                "--preferred-batch-size",
+                "4",
+            ]
+        )
+        == 0
+    )
     model_dir = tmp_path / "cfnet"
     assert (model_dir / "1" / "model.onnx").read_bytes() == onnx_path.read_bytes()
     cfg = text_format.Parse((model_dir / "config.pbtxt").read_text(), model_config_pb2.ModelConfig())
@@ -494,8 +539,23 @@ def test_tensorrt_profiles_and_trtexec_command(capsys: pytest.CaptureFixture[str
     assert profiles[1].min == (1, 3, 64, 64) and profiles[1].max == (4, 3, 1248, 1248)
     cmd = trtexec_command("m.onnx", "m.plan", "bf16", profiles[0])
     assert "--bf16" in cmd and "--optShapes=left:2x3x384x1248,right:2x3x384x1248" in cmd
-    assert main(["tensorrt", "--onnx", "m.onnx", "--out", "m.plan", "--precision", "fp16", "--shapes",
-                 "375x1242,256x512", "--print-trtexec"]) == 0
+    assert (
+        main(
+            [
+                "tensorrt",
+                "--onnx",
+                "m.onnx",
+                "--out",
+                "m.plan",
+                "--precision",
+                "fp16",
+                "--shapes",
+                "375x1242,256x512",
+                "--print-trtexec",
+            ]
+        )
+        == 0
+    )
     lines = capsys.readouterr().out.strip().splitlines()
     assert len(lines) == 2 and all(line.startswith("trtexec --onnx=m.onnx") and "--fp16" in line for line in lines)
     assert "--saveEngine=m.p1.plan" in lines[1] and "left:1x3x256x512" in lines[1]

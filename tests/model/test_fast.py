@@ -138,9 +138,7 @@ def test_bf16_fast_path_layout_and_precision_policy() -> None:
     for m in fast.modules():
         if isinstance(m, nn.Sequential):
             kids = list(m.children())
-            assert not any(
-                isinstance(b, nn.ReLU) and _last_conv(a) is not None for a, b in itertools.pairwise(kids)
-            )
+            assert not any(isinstance(b, nn.ReLU) and _last_conv(a) is not None for a, b in itertools.pairwise(kids))
     with pytest.raises(ValueError, match="float32 or bfloat16"):
         optimize_for_inference(net, torch.float16)
 

@@ -35,8 +35,14 @@ def _pair(h: int, w: int, shift: int = 5, seed: int = 0) -> tuple[np.ndarray, np
 def test_outputs_shape_dtype_and_crop(predictor: Predictor) -> None:
     left, right = _pair(70, 130)
     out = predictor.predict(left, right)
-    for a in (out.disparity, out.uncertainty, out.disparity_s3, out.uncertainty_s3, out.disparity_s4,
-              out.uncertainty_s4):
+    for a in (
+        out.disparity,
+        out.uncertainty,
+        out.disparity_s3,
+        out.uncertainty_s3,
+        out.disparity_s4,
+        out.uncertainty_s4,
+    ):
         assert a.shape == (70, 130) and a.dtype == np.float32 and np.isfinite(a).all()
     assert (out.uncertainty >= 0).all()
     # Same as padding by hand and cropping the network's output (bottom-left block of the padded map).

@@ -50,7 +50,7 @@ def test_pad_crop_round_trip(h: int, w: int) -> None:
     assert padded.shape[-2] % 32 == 0 and padded.shape[-1] % 32 == 0
     assert pad.top == padded_size(h) - h and pad.right == padded_size(w) - w
     # Zeros on top and right, the image at the bottom-left.
-    assert torch.equal(padded[..., pad.top :, : w], x)
+    assert torch.equal(padded[..., pad.top :, :w], x)
     assert (padded[..., : pad.top, :] == 0).all() and (padded[..., :, w:] == 0).all()
     assert torch.equal(crop_top_right(padded, pad), x)
     # Cropping works on B×H×W maps too and never comes back empty.

@@ -46,9 +46,7 @@ def _zbuffer_left(layers: list[Layer], xs: np.ndarray, ys: np.ndarray) -> tuple[
     return best_d, ids
 
 
-def _zbuffer_right(
-    layers: list[Layer], xs: np.ndarray, ys: np.ndarray, canvas_w: int
-) -> tuple[np.ndarray, np.ndarray]:
+def _zbuffer_right(layers: list[Layer], xs: np.ndarray, ys: np.ndarray, canvas_w: int) -> tuple[np.ndarray, np.ndarray]:
     """Right view z-buffer at right points (xs, ys) through each layer's exact inverse warp.
 
     Returns (layer int16, -1 where no layer lands; its left x float64, the texture coordinate).
@@ -170,9 +168,7 @@ def _shade(textures: list[np.ndarray], ids: np.ndarray, x: np.ndarray, rows: np.
     return out
 
 
-def _render_area(
-    layers: list[Layer], h: int, w: int, canvas_w: int, supersample: int
-) -> tuple[np.ndarray, np.ndarray]:
+def _render_area(layers: list[Layer], h: int, w: int, canvas_w: int, supersample: int) -> tuple[np.ndarray, np.ndarray]:
     """Left and right views, each (h, w, 3) float32 in [0, 1], as pixel-area integrals of one scene.
 
     Sub-sample j of pixel x lies at x + (j + 1/2)/S - 1/2 in *its own* view (left or right), so a

@@ -25,14 +25,12 @@ def need_source(name: str) -> None:
         require_system(False, f"optional photo source {name!r} is not installed ({e})")
 
 
-
 def source_installed(name: str) -> bool:
     try:
         photos._root(PHOTO_SOURCES[name])
     except PhotoSourceMissingError:
         return False
     return True
-
 
 
 def fake_source(root: Path, files: dict[str, bytes], name: str = "fake") -> PhotoSource:

@@ -42,7 +42,6 @@ def test_docs_list_every_photograph() -> None:
             assert (f.path.split("/")[0] if "/" in f.path else f.path) in doc, f.path
 
 
-
 def test_source_names_are_checked() -> None:
     assert normalize_sources("skimage") == ("skimage",)
     assert normalize_sources(["mate", "lomiri", "skimage"]) == ("skimage", "lomiri", "mate")

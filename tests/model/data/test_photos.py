@@ -45,7 +45,6 @@ def test_default_bank_is_round_twos() -> None:
         np.testing.assert_array_equal(photo, expected)
 
 
-
 @pytest.mark.parametrize("name", list(COUNTS))
 def test_each_source_loads(name: str) -> None:
     need_source(name)
@@ -73,7 +72,6 @@ def test_several_sources_in_one_bank_in_registry_order() -> None:
     assert load_photos(["skimage", other]) is bank
     tex = photo_texture(np.random.default_rng(0), 48, 64, sources=[other, "skimage"])
     assert tex.shape == (48, 64, 3) and tex.dtype == np.float32
-
 
 
 def test_textures_come_from_the_requested_sources(tmp_path: Path, fresh_cache: None, monkeypatch) -> None:

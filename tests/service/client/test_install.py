@@ -122,7 +122,10 @@ def test_client_install_has_no_server_and_reaches_the_server(
     # server or the model
     shipped = subprocess.run(
         [python, "-c", "from importlib.metadata import files; print('\\n'.join(str(f) for f in files('cfnet-robot')))"],
-        capture_output=True, text=True, check=True, cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        check=True,
+        cwd=tmp_path,
     ).stdout.split()
     ours = [f for f in shipped if not f.startswith("cfnet_robot-")]
     assert ours and not [f for f in ours if not f.startswith(ROBOT_FILES)], sorted(ours)

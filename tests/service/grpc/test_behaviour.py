@@ -27,6 +27,8 @@ from tests.service.fakes import MAX_MESSAGE, fake_server, pair, ran
 from tests.service.helpers import ServiceProcess, encode, metric
 
 pytestmark = pytest.mark.anyio
+
+
 @pytest.fixture
 def anyio_backend() -> str:
     return "asyncio"

@@ -110,9 +110,7 @@ def test_sigterm_under_load_finishes_every_accepted_request(tmp_path_factory: py
         with ThreadPoolExecutor(n) as pool:
             # Seconds of work each, so that all n are still in flight when SIGTERM arrives; the
             # deadline is the longest allowed, as the batches run one after another.
-            jobs = [
-                pool.submit(post, proc.client, random_pair(192, 384, seed=40 + i), timeout_s=120) for i in range(n)
-            ]
+            jobs = [pool.submit(post, proc.client, random_pair(192, 384, seed=40 + i), timeout_s=120) for i in range(n)]
             proc.wait_metric("cfnet_requests_in_flight", n)
             proc.proc.send_signal(signal.SIGTERM)
             end = time.monotonic() + 60

@@ -18,9 +18,19 @@ from tests.service.helpers import REPO
 
 def _spec(**overrides: object) -> WorkerSpec:
     base: dict[str, object] = dict(
-        index=0, device="cpu", checkpoint=None, allow_random_weights=True, seed=0, max_disparity=None,
-        activation=None, precision="fp32", num_threads=1, omp_wait_policy="PASSIVE", warmup_shape=(64, 128),
-        log_level="info", log_format="text",
+        index=0,
+        device="cpu",
+        checkpoint=None,
+        allow_random_weights=True,
+        seed=0,
+        max_disparity=None,
+        activation=None,
+        precision="fp32",
+        num_threads=1,
+        omp_wait_policy="PASSIVE",
+        warmup_shape=(64, 128),
+        log_level="info",
+        log_format="text",
     )
     base.update(overrides)
     return WorkerSpec(**base)  # type: ignore[arg-type]

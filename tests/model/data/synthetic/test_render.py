@@ -24,13 +24,9 @@ def _noise_texture(seed: int, width: int) -> np.ndarray:
     return np.repeat(t[..., None], 3, axis=2).astype(np.float32)
 
 
-def _surface(
-    a: float, b: float = 0.0, c: float = 0.0, e: float = 0.0, seed: int = 0, canvas: int = W + 80
-) -> Layer:
+def _surface(a: float, b: float = 0.0, c: float = 0.0, e: float = 0.0, seed: int = 0, canvas: int = W + 80) -> Layer:
     """One white-noise layer covering the view: d = a + b·x + c·y + e·x² (left px)."""
-    return Layer(
-        Everywhere(), a=a, b=b, c=c, texture=_noise_texture(seed, canvas), textured=True, e=e
-    )
+    return Layer(Everywhere(), a=a, b=b, c=c, texture=_noise_texture(seed, canvas), textured=True, e=e)
 
 
 def _render(layer: Layer, render: str, supersample: int = 4) -> Views:
@@ -184,9 +180,7 @@ def test_area_occlusion_edges_are_mixed_pixels_in_both_views() -> None:
     v = render_views(layers, cfg, W + 80)
     np.testing.assert_allclose(v.left[:, 98:103, 0], np.tile([0.2, 0.2, 0.35, 0.8, 0.8], (H, 1)), atol=1e-5)
     np.testing.assert_allclose(v.right[:, 83:88, 0], np.tile([0.2, 0.2, 0.5, 0.8, 0.8], (H, 1)), atol=1e-5)
-    pv = render_views(
-        layers, SyntheticConfig(height=H, width=W, max_disparity=64, photometric=False), W + 80
-    )
+    pv = render_views(layers, SyntheticConfig(height=H, width=W, max_disparity=64, photometric=False), W + 80)
     assert set(np.unique(pv.left)) == set(np.unique(pv.right)) == {np.float32(0.2), np.float32(0.8)}
     # the ground truth is the pixel centre's, as in point mode: pixel 100 is background
     np.testing.assert_array_equal(v.disparity, pv.disparity)
