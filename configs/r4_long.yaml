@@ -5,7 +5,7 @@
 # listed in docs/training.md ("Round four: the long run") with the step they took effect.
 #   mkdir -p runs/r4_long && OMP_WAIT_POLICY=PASSIVE setsid nohup .venv/bin/python -m model.train \
 #     --config configs/r4_long.yaml --resume runs/levers/control/checkpoint_000150.ckpt >> runs/r4_long/log.txt 2>&1 &
-#   (afterwards --resume auto)
+#   (afterwards --resume auto; the step-600 checkpoint is round four's shipped file, 8cf740b52c0c)
 name: r4_long
 seed: 4
 device: cpu
@@ -19,7 +19,7 @@ max_disparity: 96
 activation: relu
 switch_to_mish_at: null
 batch_size: 2
-lr: 0.00025                  # round two's last LR: short runs that move the weights without a restart's jolt
+lr: 0.0000625                # 2.5e-4 (round two's last LR, the control's) to step 532, then a quarter of it
 lr_schedule: ""
 schedule_unit: step
 max_steps: 20000
@@ -40,10 +40,10 @@ train:
   curved_prob: 0.35
   view_light: 0.15
   blur_prob: 0.4
-  blur_asym: 0.1
+  blur_asym: 0.3              # the point_render lever (the one that helped) from step 274; before: 0.1
   jpeg_prob: 0.3
-  jpeg_mode: paired
-  render: area
+  jpeg_mode: independent      # point_render, from step 274; before: paired
+  render: point               # point_render, from step 274; before: area
   supersample: 4
 augment:
   chromatic: true
